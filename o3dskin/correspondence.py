@@ -224,14 +224,18 @@ class Correspondence:
     """Template -> target correspondence (target arrays follow the cleaned target's point order).
 
     Attributes:
-        C: (k, k) functional map, template spectral coefficients -> target coefficients (``basis_*`` bases).
+        C: (k, k) functional map, template spectral coefficients -> target coefficients (``basis_*`` bases);
+            ``None`` until ``basis_target`` is first accessed (it is the point map's, ``Phi_S^T M_S Phi_T[p2p]``).
         p2p: (n,) for each target point, a template vertex.
         template_tri, template_bary: (n,), (n, 3) the point of the template's rest surface each target point maps
             to, as a triangle and barycentric coordinates; ``template_points`` (n, 3) is that point.
         confidence: (n,) in [0, 1] (distance and normal agreement with the registered template).
         pose, trans: the template pose that registers it onto the target (library convention).
         adapted_vertices: (n_template, 3) the template's rest shape adapted to the target's body during
-            registration (posing it with ``pose``/``trans`` and the template's joints overlays the target).
+            registration: posing it with ``pose``/``trans`` and the template's joints, then multiplying by
+            ``scale`` (about the origin), overlays the target.
+        scale: global size of the target relative to the template (see ``adapted_vertices``).
+        k: number of eigenfunctions of the lazily computed bases and ``C``.
         info: diagnostics (hypothesis residuals, timings, landmark indices).
     ``basis_template`` / ``basis_target`` (:class:`o3dskin.basis.SpectralBasis` over all points) are computed on
     first access and cached; ``C`` is expressed in them.
@@ -247,6 +251,8 @@ class Correspondence:
     template_points: np.ndarray
     info: dict = field(default_factory=dict)
     adapted_vertices: np.ndarray | None = None
+    scale: float = 1.0
+    k: int = 50
     _template: Template | None = field(default=None, repr=False)
     _target: object = field(default=None, repr=False)
     _bases: dict = field(default_factory=dict, repr=False)
@@ -254,7 +260,7 @@ class Correspondence:
     @property
     def basis_template(self):
         if "T" not in self._bases:
-            self._bases["T"] = _template_basis(self._template, self.C.shape[1])
+            self._bases["T"] = _template_basis(self._template, self._k())
         return self._bases["T"]
 
     @property
@@ -262,9 +268,12 @@ class Correspondence:
         if "S" not in self._bases:
             from .basis import compute_basis
 
-            self._bases["S"] = compute_basis(self._target, k=self.C.shape[0])
+            self._bases["S"] = compute_basis(self._target, k=self._k())
             self._refit_C()
         return self._bases["S"]
+
+    def _k(self) -> int:
+        return int(self.C.shape[0]) if self.C is not None else int(self.k)
 
     def _refit_C(self) -> None:
         """C from the point map, in the cached bases: C = Phi_S^T M_S Phi_T[p2p]."""
@@ -294,42 +303,146 @@ def _spectral(points, faces, k):
     return ev, Phi, Mn, M.diagonal()
 
 
-def _template_data(template: Template, k: int):
-    key = f"corr{k}"
-    if key not in template._cache:
-        evT, PhiT, MTn, mT = _spectral(template.vertices, template.faces, k)
-        geo = HeatGeodesics(template.vertices, template.faces)
-        tips = template_tips(template)
-        tip_idx = np.array([tips[r] for r in TIP_ROLES])
-        fields = np.array([geo(i) for i in tip_idx])
-        from .geometry import farthest_point_sample
+# ------------------------------------------------------------------------------------------------ geodesic rings
+# levels (in units of sqrt(body area)) of the geodesic rings around each tip: head to the neck, hands to the
+# shoulders, feet to the hips.  A ring's centroid lies inside the limb, on its axis: it does not care which
+# side of the limb the surface faces, so front/back cannot be confused, and it follows the limb in any pose.
+_RING_LEVELS = (np.arange(0.03, 0.21, 0.025), np.arange(0.02, 0.46, 0.025), np.arange(0.02, 0.46, 0.025),
+                np.arange(0.02, 0.61, 0.025), np.arange(0.02, 0.61, 0.025))
 
-        cand = np.sort(farthest_point_sample(template.vertices, min(4000, template.n_vertices)))
-        template._cache[key] = dict(evals=evT, Phi=PhiT, Mn=MTn, tips=tip_idx, fields=fields, candidates=cand,
-                                    rootA=np.sqrt(mT.sum()), areas=tip_areas(fields, mT))
+
+def geodesic_rings(fields: np.ndarray, mass: np.ndarray, root_area: float, band: float = 0.012):
+    """Ring-averaging matrix (m, n) — row = area-weighted mean over the points whose geodesic distance to one tip
+    is within ``band`` of a level — and the (role, level) key of each row."""
+    rows, cols, vals, keys = [], [], [], []
+    for r, levels in enumerate(_RING_LEVELS):
+        f = fields[r] / root_area
+        for lev in levels:
+            idx = np.flatnonzero(np.abs(f - lev) < band)
+            if len(idx) < 4 or mass[idx].sum() <= 0:
+                continue
+            rows.append(np.full(len(idx), len(keys)))
+            cols.append(idx)
+            vals.append(mass[idx] / mass[idx].sum())
+            keys.append((r, round(float(lev), 3)))
+    if not keys:
+        return sp.csr_matrix((0, len(mass))), []
+    R = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(len(keys), len(mass)))
+    return R, keys
+
+
+SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
+
+
+def _template_data(template: Template):
+    key = "corr_v2"
+    if key not in template._cache:
+        from .basis import cached_basis
+        from .geometry import vertex_areas
+
+        V, F = template.vertices, template.faces
+        mass = vertex_areas(V, F)
+        geo = HeatGeodesics(V, F)
+        tips = template_tips(template)
+        # the tips the target side will find are geodesic extremities: take the template's own (same method),
+        # each role the extremity nearest its bone-based guess (e.g. the big toe, not the foot's outer edge)
+        ext, _ = geodesic_tips(geo, template.n_vertices, 8)
+        guess = V[[tips[r] for r in TIP_ROLES]]
+        dd = np.linalg.norm(V[ext][None] - guess[:, None], axis=2)
+        tip_idx = np.array([ext[np.argmin(dd[r])] if dd[r].min() < 0.15 else tips[TIP_ROLES[r]] for r in range(5)])
+        fields = np.array([geo(i) for i in tip_idx])
+        rootA = float(np.sqrt(mass.sum()))
+        rings, keys = geodesic_rings(fields, mass, rootA)
+        basis = cached_basis(V, faces=F, k=SHAPE_K + 1)
+        template._cache[key] = dict(tips=tip_idx, fields=fields, rootA=rootA, areas=tip_areas(fields, mass),
+                                    rings=rings, ring_keys={kk: i for i, kk in enumerate(keys)},
+                                    Phi=basis.evecs[:, :SHAPE_K + 1], evals=basis.evals[:SHAPE_K + 1])
     return template._cache[key]
 
 
-_SCALES = (0.15, 0.3, 0.6, 1.2)
+def _geodesic_domain(shape, max_points: int, seed: int):
+    """Where the target's geodesics are computed: the mesh itself, a quadric decimation of it (a mesh keeps
+    limbs that touch apart, a point cloud would bridge them), or a farthest-point sample of a point cloud.
+    Returns (points, faces or None, mass)."""
+    from .geometry import _voxel_representatives, mesh_components, vertex_areas
+
+    P = shape.points
+    if shape.is_mesh:
+        if shape.n_points <= max_points:
+            return P, shape.faces, vertex_areas(P, shape.faces)
+        import open3d as o3d
+
+        from .basis import _compact_mesh
+
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(P),
+                                         o3d.utility.Vector3iVector(shape.faces.astype(np.int32)))
+        dec = mesh.simplify_quadric_decimation(int(2 * max_points))
+        V2, F2 = _compact_mesh(np.asarray(dec.vertices), np.asarray(dec.triangles).astype(np.int64))
+        if len(F2) and len(V2) > 100 and mesh_components(F2, len(V2))[0] == 1:
+            a = vertex_areas(V2, F2)
+            if np.all(np.isfinite(a)) and a.sum() > 0:
+                return V2, F2, a
+    # an even sample (one point per voxel) is enough for geodesics, and ~linear in n
+    idx = _voxel_representatives(P, max_points) if len(P) > max_points else np.arange(len(P))
+    Ps = P[idx]
+    # the point-cloud Laplacian's lumped mass: each point's share of the surface area (ring levels are relative
+    # to the body's area, so it must be the real one)
+    import robust_laplacian
+
+    _, M = robust_laplacian.point_cloud_laplacian(Ps, n_neighbors=30)
+    return Ps, None, np.asarray(M.diagonal(), float)
 
 
-def _descriptors(fields: np.ndarray, rootA: float) -> np.ndarray:
-    f = fields / rootA
-    return np.vstack([np.exp(-(f / s) ** 2) for s in _SCALES] + [f])
+def _similarity(A: np.ndarray, B: np.ndarray):
+    """Scale s, rotation R, translation t minimising ||s R a + t - b||^2 (Umeyama)."""
+    from .fitting import kabsch
+
+    R, _ = kabsch(A, B)
+    ca, cb = A.mean(0), B.mean(0)
+    s = float(np.sum((B - cb) * ((A - ca) @ R.T)) / max(np.sum((A - ca) ** 2), 1e-12))
+    s = float(np.clip(s, 0.2, 5.0))
+    return s, R, cb - s * R @ ca
 
 
-def correspond(template: Template, target, *, k: int = 50, k_init: int = 20, landmarks=None, refine: bool = True,
-               seed: int = 0, max_basis_points: int = 6000, n_hypotheses: int = 2, progress=None) -> Correspondence:
+def correspond(template: Template, target, *, k: int = 50, landmarks=None, refine: bool = True, seed: int = 0,
+               max_basis_points: int = 6000, n_hypotheses: int = 2, n_registrations: int = 3,
+               progress=None) -> Correspondence:
     """Automatic correspondence between ``template`` and ``target`` (a cleaned :class:`o3dskin.geometry.Shape`,
     or anything :func:`o3dskin.geometry.as_shape` accepts, which is then cleaned).
 
+    1. geodesic extremities of the target (heat method on the mesh, a decimation of it, or a point sample),
+       labelled head / hands / feet by their geodesic distance matrix and blob sizes: ``n_hypotheses``
+       labellings, each with its left/right mirror;
+    2. for each labelling, *geodesic rings* around every tip (level sets of the distance to it, at levels
+       relative to the body's size) are paired with the template's; their centroids lie on the limb axes, so a
+       similarity + LBS pose fit to them puts every limb in place without any front/back ambiguity;
+    3. the ``n_registrations`` labellings whose rings fit best are registered to the surface (closest points
+       both ways, the rings kept as anchors, global scale and a low-frequency rest-shape displacement solved
+       too); the best surface fit wins — a mirrored labelling means a body facing backwards, which cannot fit;
+    4. the winner is refined and every target point is embedded on the template's rest surface (closest point
+       of the registered template: triangle + barycentric), with a confidence from distance and normal
+       agreement.  ``C`` (``k`` eigenfunctions) is the functional map of that point map, computed on first
+       access of ``basis_target``.
+
     ``landmarks``: optional (m, 2) integer pairs (template vertex, target point index) that are trusted; they
-    join the map's pairs in the registration with a high weight.
+    join the ring pairs with a high weight.
     """
+    from .basis import _blas_single_thread
+
+    # small dense solves: single-threaded BLAS is several times faster than two spinning threads
+    with _blas_single_thread():
+        return _correspond(template, target, k=k, landmarks=landmarks, refine=refine, seed=seed,
+                           max_basis_points=max_basis_points, n_hypotheses=n_hypotheses,
+                           n_registrations=n_registrations, progress=progress)
+
+
+def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_points, n_hypotheses, n_registrations,
+                progress):
     import time
 
-    from .fitting import kabsch, relative_from_world, world_from_relative
-    from .geometry import Shape, as_shape, clean, farthest_point_sample
+    from .fitting import relative_from_world, world_from_relative
+    from .geometry import Shape, as_shape, clean
     from .skeleton import axis_angle_to_matrix, matrix_to_axis_angle
 
     t0 = time.perf_counter()
@@ -337,89 +450,88 @@ def correspond(template: Template, target, *, k: int = 50, k_init: int = 20, lan
     P = shape.points
     n = len(P)
     nrm = shape.normals
-    rng = np.random.default_rng(seed)
     lm = None
     if landmarks is not None:
         lm = np.asarray(landmarks, dtype=np.int64).reshape(-1, 2)
         if lm.size and (lm[:, 0].min() < 0 or lm[:, 0].max() >= template.n_vertices or lm[:, 1].min() < 0
                         or lm[:, 1].max() >= n):
             raise ValueError(f"landmarks: template indices must be < {template.n_vertices} and target indices < {n}")
-    # ---- spectral stage on a subsample (cost grows ~linearly with n)
-    if n > max_basis_points:
-        sub = np.sort(farthest_point_sample(P, max_basis_points, seed=seed))
-        Psub, Fsub = P[sub], None
-    else:
-        sub, Psub, Fsub = np.arange(n), P, (shape.faces if shape.is_mesh else None)
-    td = _template_data(template, k)
-    evS, PhiS, MSn, mS = _spectral(Psub, Fsub, k)
-    geoS = HeatGeodesics(Psub, Fsub)
-    tipS, fieldsS = geodesic_tips(geoS, len(Psub), 6, seed=seed)
-    aS = tip_areas(fieldsS, mS)
-    rootAS = np.sqrt(mS.sum())
+    td = _template_data(template)
+    info: dict = {}
+    # ---- 1. geodesic extremities and their labellings
+    Ps, Fs, ms = _geodesic_domain(shape, max_basis_points, seed)
+    geoS = HeatGeodesics(Ps, Fs)
+    tipS, fieldsS = geodesic_tips(geoS, len(Ps), 6, seed=seed)
+    aS = tip_areas(fieldsS, ms)
+    rootAS = float(np.sqrt(ms.sum()))
     hyps = label_hypotheses(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["areas"], aS, n_keep=n_hypotheses)
-    info: dict = dict(t_spectral=time.perf_counter() - t0)
-    AT = td["Phi"][:, :k_init].T @ (td["Mn"] @ _descriptors(td["fields"], td["rootA"]).T)
-    sel = rng.choice(len(Psub), min(3000, len(Psub)), replace=False)
-    reg = LBSRegistration(template.vertices, template.faces, template.weights, template.skeleton, P, nrm,
-                          max_points=3000, seed=seed)
-    best = None
-    from .geometry import vertex_normals
-
-    NT = vertex_normals(template.vertices, template.faces)
-    nsub = nrm[sub]
+    info["t_geodesics"] = time.perf_counter() - t0
+    # ---- 2. ring pairs and a pose fit per labelling
+    V = template.vertices
+    nv = len(V)
+    skel = template.skeleton
+    j0 = template.joints[0]
+    K = SHAPE_K
+    reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=3000, seed=seed + 1,
+                          shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"])
+    cands = []
     for h, perm in enumerate(hyps):
-        BS = PhiS[:, :k_init].T @ (MSn @ _descriptors(fieldsS[perm], rootAS).T)
-        C0 = fmap_from_descriptors(td["evals"][:k_init], AT, evS[:k_init], BS)
-        cand = td["candidates"]
-        C, p2p = zoomout(p2p_from_fmap(C0, td["Phi"], PhiS, cand), td["Phi"], PhiS, MSn, k_init, k, step=10,
-                         candidates=cand)
-        orient = orientation_score(Psub, nsub, p2p, template.vertices, NT, seed=seed)
-        info[f"hypothesis_{h}_orientation"] = orient
-        if orient < -0.15:  # clearly a mirror map: the left/right flip the labels could not see
-            continue
-        tid, tpt = p2p[sel], Psub[sel]
+        RgS, keysS = geodesic_rings(fieldsS[perm], ms, rootAS)
+        both = [(i, td["ring_keys"][kk]) for i, kk in enumerate(keysS) if kk in td["ring_keys"]]
+        iS = np.array([a for a, _ in both], np.int64)
+        ids = np.concatenate([nv + np.array([b for _, b in both], np.int64), td["tips"]])
+        tgt = np.vstack([RgS[iS] @ Ps, Ps[tipS[perm]]])
         if lm is not None and len(lm):
-            tid = np.concatenate([tid, np.repeat(lm[:, 0], 20)])
-            tpt = np.concatenate([tpt, np.repeat(P[lm[:, 1]], 20, axis=0)])
-        R, t = kabsch(template.vertices[tid], tpt)
-        poses = np.zeros((template.skeleton.n_bones, 3))
+            rep = max(1, len(ids) // (4 * len(lm)))
+            ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
+            tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
+        s0, R, t = _similarity(reg.V[ids], tgt)
+        poses = np.zeros((skel.n_bones, 3))
         poses[0] = matrix_to_axis_angle(R)
-        trans = t + R @ template.joints[0] - template.joints[0]
-        poses, trans = reg.fit_pairs(poses, trans, tid, tpt, scales=(0.3, 0.15, 0.08, 0.04))
-        Rw = world_from_relative(template.skeleton.parents, axis_angle_to_matrix(poses))
-        res = reg.residual(Rw, trans)
-        Pp, _, _ = reg.posed(Rw, trans)
-        pair_d = float(np.median(np.linalg.norm(Pp[tid] - tpt, axis=1)))
-        info[f"hypothesis_{h}_residual"] = res
+        reg.c[:] = 0.0
+        reg.scale = s0
+        poses, trans = reg.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
+                                     solve_scale=True)
+        Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
+        pair_d = float(np.median(np.linalg.norm(reg.posed(Rw, trans)[0][ids] - tgt, axis=1)))
         info[f"hypothesis_{h}_pairs"] = pair_d
-        # a right hypothesis fits the surface AND agrees with its own map
-        score = res + 0.25 * pair_d
+        cands.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=reg.scale, pair=pair_d))
         if progress:
-            progress(h + 1, len(hyps))
-        if best is None or score < best[0]:
-            best = (score, h, C, p2p, poses, trans, perm)
-    res, h, C, p2p, poses, trans, perm = best
-    info.update(hypothesis=h, tips_target=sub[tipS[perm]].tolist(), t_map=time.perf_counter() - t0)
-    rest_shape = template.vertices
+            progress(h + 1, len(hyps) + n_registrations)
+    info["t_pairs"] = time.perf_counter() - t0
+    # ---- 3. surface registration of the best few; the best surface fit wins
+    cands.sort(key=lambda c: c["pair"])
+    best = None
+    schedule = ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4), (0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
+    for j, c in enumerate(cands[: max(1, n_registrations)]):
+        reg.c[:] = 0.0
+        reg.scale = c["scale"]
+        Rw, trans = c["Rw"], c["trans"]
+        for max_d, cmin in schedule:
+            Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
+                                    anchors=(c["ids"], c["tgt"]), anchor_weight=0.3, solve_scale=True)
+        res = reg.residual(Rw, trans)
+        info[f"hypothesis_{c['h']}_residual"] = res
+        if best is None or res < best[0]:
+            best = (res, c, Rw, trans, reg.c.copy(), reg.scale)
+        if progress:
+            progress(len(hyps) + j + 1, len(hyps) + n_registrations)
+    res, c, Rw, trans, shape_c, scale = best
+    reg.c[:] = shape_c
+    reg.scale = scale
+    from scipy.spatial import cKDTree as _Tree
+
+    tip_full = _Tree(P).query(Ps[tipS[c["perm"]]])[1]
+    info.update(hypothesis=c["h"], tips_target=tip_full.tolist(), t_map=time.perf_counter() - t0)
+    # ---- 4. refinement and embedding
     if refine:
-        # pose + low-frequency rest-shape displacement (template basis): first on the map's pairs, then on
-        # closest points — bodies differ in height and girth, and a rigid-shape template cannot embed them
-        K = min(40, td["Phi"].shape[1])
-        reg = LBSRegistration(template.vertices, template.faces, template.weights, template.skeleton, P, nrm,
-                              max_points=4000, seed=seed + 1, shape_basis=td["Phi"][:, :K], shape_evals=td["evals"][:K])
-        Rw = world_from_relative(template.skeleton.parents, axis_angle_to_matrix(poses))
-        pairs = (p2p[sel], Psub[sel])
-        for _ in range(4):
-            Rw, trans, _ = reg.step(Rw, trans, 0.06, -1.0, solve_shape=True, lam_shape=1e-3, pairs=pairs)
-        for max_d, cmin in ((0.06, 0.2), (0.04, 0.4), (0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6)):
-            Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3)
+        for max_d, cmin in ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6), (0.015, 0.6), (0.015, 0.6)):
+            Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
+                                      anchors=(c["ids"], c["tgt"]), anchor_weight=0.1, solve_scale=True)
         info["registration_rms"] = rms
-        poses = matrix_to_axis_angle(relative_from_world(template.skeleton.parents, Rw))
-        posed, _, _ = reg.posed(Rw, trans)
-        rest_shape = reg.rest_vertices()
-    else:
-        posed = template.pose(poses, trans).astype(np.float64)
-    # ---- embed every target point on the registered template, then read it on the rest surface
+    poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
+    posed = reg.posed(Rw, trans)[0][:nv]
+    rest_shape = reg.rest_vertices().copy()
     q, tri, bary = closest_surface(posed, template.faces, P)
     d = np.linalg.norm(q - P, axis=1)
     Fm = template.faces
@@ -428,10 +540,11 @@ def correspond(template: Template, target, *, k: int = 50, k_init: int = 20, lan
     cosn = np.sum(fn * nrm, 1)
     diag = np.linalg.norm(P.max(0) - P.min(0))
     conf = np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(cosn, 0.0, 1.0)
-    tpts = np.einsum("nk,nkd->nd", bary, template.vertices[Fm[tri]])
+    tpts = np.einsum("nk,nkd->nd", bary, V[Fm[tri]])
     p2p_full = Fm[tri, np.argmax(bary, 1)]
+    info["scale"] = scale
     info["t_total"] = time.perf_counter() - t0
-    out = Correspondence(C=C, p2p=p2p_full, template_tri=tri, template_bary=bary, confidence=conf, pose=poses,
-                         trans=trans, template_points=tpts, info=info, adapted_vertices=rest_shape,
-                         _template=template, _target=shape)
+    out = Correspondence(C=None, p2p=p2p_full, template_tri=tri, template_bary=bary, confidence=conf, pose=poses,
+                         trans=trans, template_points=tpts, info=info, adapted_vertices=rest_shape, scale=scale,
+                         k=int(k), _template=template, _target=shape)
     return out

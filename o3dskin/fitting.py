@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import cho_factor, cho_solve
 from scipy.spatial import cKDTree
 
 from .skeleton import Skeleton, axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
@@ -153,10 +154,20 @@ class LBSRegistration:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, weights: sp.csr_matrix, skeleton: Skeleton,
                  target: np.ndarray, target_normals: np.ndarray, shape_basis: np.ndarray | None = None,
-                 shape_evals: np.ndarray | None = None, max_points: int = 6000, seed: int = 0):
+                 shape_evals: np.ndarray | None = None, max_points: int = 6000, seed: int = 0,
+                 virtual: sp.spmatrix | None = None):
         self.V = np.asarray(vertices, float)
         self.F = np.asarray(faces, np.int64)
         self.W = sp.csr_matrix(weights)
+        self.ns = len(self.V)  # surface vertices; ``virtual`` rows follow them
+        if virtual is not None:
+            # virtual points: fixed averages of surface vertices (e.g. centroids of rings around a limb), posed
+            # with the averaged weights; usable in fixed pairs / anchors, never in closest-point pairs
+            Rg = sp.csr_matrix(virtual)
+            self.V = np.vstack([self.V, Rg @ self.V])
+            self.W = sp.vstack([self.W, Rg @ self.W]).tocsr()
+            if shape_basis is not None:
+                shape_basis = np.vstack([shape_basis, Rg @ shape_basis])
         self.skel = skeleton
         self.S = (self.W @ descendant_matrix(skeleton.parents)).tocsr()  # (n, B) subtree weights
         rng = np.random.default_rng(seed)
@@ -166,14 +177,21 @@ class LBSRegistration:
         self.T = T[sel]
         self.Tn = np.asarray(target_normals, float)[sel]
         self.tree_T = cKDTree(self.T)
-        self.tsel = rng.choice(len(self.V), min(max_points, len(self.V)), replace=False) if len(self.V) > max_points \
-            else np.arange(len(self.V))
+        self.tsel = rng.choice(self.ns, min(max_points, self.ns), replace=False) if self.ns > max_points \
+            else np.arange(self.ns)
         self.Phi = shape_basis
         self.evals = shape_evals
         self.c = None if shape_basis is None else np.zeros((shape_basis.shape[1], 3))
         self._D = descendant_matrix(skeleton.parents)  # (B, B): row b sums omega over b and its ancestors
+        # global scale about the origin, applied after posing: bodies differ in size far beyond what a
+        # low-frequency shape displacement should absorb (posed point = scale * LBS(rest; pose, trans))
+        self.scale = 1.0
 
     def rest_vertices(self) -> np.ndarray:
+        """The (possibly shape-adapted) rest surface vertices."""
+        return self._rest()[: self.ns]
+
+    def _rest(self) -> np.ndarray:
         if self.c is None:
             return self.V
         return self.V + self.Phi @ self.c
@@ -182,8 +200,8 @@ class LBSRegistration:
         rel = relative_from_world(self.skel.parents, Rw)
         G, A = forward_kinematics(self.skel.parents, self.skel.heads, rel, trans)
         M = (self.W @ A.reshape(-1, 12)).reshape(-1, 3, 4)
-        X = self.rest_vertices()
-        P = np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3]
+        X = self._rest()
+        P = self.scale * (np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3])
         return P, M, G
 
     @staticmethod
@@ -196,7 +214,7 @@ class LBSRegistration:
 
     def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float):
         """(template vertex, target point, normal) pairs from both directions."""
-        tree_P = cKDTree(P)
+        tree_P = cKDTree(P[: self.ns])
         d1, i1 = tree_P.query(self.T)  # target -> template
         ok1 = (d1 < max_dist) & (np.sum(Pn[i1] * self.Tn, 1) > cos_min)
         d2, j2 = self.tree_T.query(P[self.tsel])
@@ -213,43 +231,52 @@ class LBSRegistration:
         d = np.abs(np.sum((P[vi] - tp) * nn, 1))
         return float(np.sqrt(np.mean(np.minimum(d, max_dist) ** 2)))
 
-    def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None):
+    def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
+             anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False):
         """One Gauss-Newton step; returns updated (Rw, trans) and the rms residual.
 
         ``pairs=None``: point-to-plane on closest-point pairs (both directions) within ``max_dist`` whose normals
         agree (cosine > ``cos_min``); ``pairs=(template vertex ids, target points)``: point-to-point on those fixed
-        pairs, robust scale ``max_dist``.
+        pairs, robust scale ``max_dist``.  ``anchors=(template vertex ids, target points)`` adds fixed
+        point-to-point pairs (robust scale ``anchor_scale``) to the closest-point terms, their total weight
+        ``anchor_weight`` times that of the surface terms: they keep the registration from sliding along limbs.
+        ``solve_scale``: also update the global :attr:`scale`.
         """
         P, M, G = self.posed(Rw, trans)
+
+        def fixed(v0, t0, scale):
+            m = len(v0)
+            d3 = np.linalg.norm(P[v0] - t0, axis=1)  # robust weight from the full 3D distance of each pair
+            return (np.tile(v0, 3), np.tile(t0, (3, 1)), np.repeat(np.eye(3), m, axis=0),
+                    np.tile(1.0 / (1.0 + (d3 / scale) ** 2) ** 2, 3))
+
         if pairs is None:
             Pn = self.vertex_normals(P, self.F)
             vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min)
+            rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
+            if anchors is not None and len(anchors[0]) and len(vi):
+                av, at, an, aw = fixed(np.asarray(anchors[0]), np.asarray(anchors[1], float), anchor_scale)
+                aw = aw * (anchor_weight * rw.sum() / max(aw.sum(), 1e-12))
+                vi, tp, nn, rw = (np.concatenate([vi, av]), np.vstack([tp, at]), np.vstack([nn, an]),
+                                  np.concatenate([rw, aw]))
         else:
-            v0, t0 = pairs
-            m = len(v0)
-            vi = np.tile(v0, 3)
-            tp = np.tile(t0, (3, 1))
-            nn = np.repeat(np.eye(3), m, axis=0)
+            vi, tp, nn, rw = fixed(pairs[0], pairs[1], max_dist)
         if len(vi) < 50:
             return Rw, trans, np.inf
         r = np.sum((P[vi] - tp) * nn, 1)
-        if pairs is not None:
-            # robust weight from the full 3D distance of each pair
-            d3 = np.linalg.norm(P[v0] - t0, axis=1)
-            rw = np.tile(1.0 / (1.0 + (d3 / max_dist) ** 2) ** 2, 3)
-        else:
-            sig = max_dist / 3.0
-            rw = 1.0 / (1.0 + (r / sig) ** 2)
         B = self.skel.n_bones
-        heads = G[:, :3, 3]
+        s = self.scale
+        heads = s * G[:, :3, 3]
         Sd = self.S[vi].toarray()
         pxn = np.cross(P[vi], nn)
         Jrot = (Sd[:, :, None] * (pxn[:, None, :] - np.cross(heads[None, :, :], nn[:, None, :]))).reshape(len(vi), 3 * B)
-        cols = [Jrot, nn]
+        cols = [Jrot, s * nn]
         if solve_shape and self.Phi is not None:
-            a = np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = R^T n
+            a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = s R^T n
             Ph = self.Phi[vi]
             cols.append((a[:, :, None] * Ph[:, None, :]).reshape(len(vi), -1))  # order (axis, k)
+        if solve_scale:
+            cols.append(np.sum(P[vi] * nn, 1, keepdims=True) / s)
         J = np.hstack(cols)
         sw = np.sqrt(rw)
         Jw = J * sw[:, None]
@@ -262,10 +289,12 @@ class LBSRegistration:
         if solve_shape and self.Phi is not None:
             k = self.Phi.shape[1]
             ev = self.evals if self.evals is not None else np.ones(k)
-            reg[3 * B + 3:] = lam_shape * scale * np.tile(1.0 + 10.0 * ev / max(ev[-1], 1e-12), 3)
+            reg[3 * B + 3: 3 * B + 3 + 3 * k] = lam_shape * scale * np.tile(1.0 + 10.0 * ev / max(ev[-1], 1e-12), 3)
+        if solve_scale:
+            reg[-1] = 1e-6 * scale
         A[np.diag_indices_from(A)] += reg
         try:
-            delta = -np.linalg.solve(A, g)
+            delta = -cho_solve(cho_factor(A), g)
         except np.linalg.LinAlgError:
             return Rw, trans, np.inf
         omega = delta[: 3 * B].reshape(B, 3)
@@ -276,18 +305,21 @@ class LBSRegistration:
         trans = trans + delta[3 * B: 3 * B + 3]
         if solve_shape and self.Phi is not None:
             k = self.Phi.shape[1]
-            self.c = self.c + delta[3 * B + 3:].reshape(3, k).T
+            self.c = self.c + delta[3 * B + 3: 3 * B + 3 + 3 * k].reshape(3, k).T
+        if solve_scale:
+            self.scale = float(np.clip(s + delta[-1], 0.5 * s, 2.0 * s))
         rms = float(np.sqrt(np.average(r ** 2, weights=rw)))
         return newRw, trans, rms
 
     def fit_pairs(self, poses, trans, template_ids, target_points, scales=(0.15, 0.08, 0.04), iters: int = 3,
-                  lam_pose: float = 1e-3):
+                  lam_pose: float = 1e-3, solve_scale: bool = False):
         """Pose the template onto fixed (template vertex, target point) pairs, robustly (coarse to fine)."""
         Rw = world_from_relative(self.skel.parents, axis_angle_to_matrix(poses))
         trans = np.asarray(trans, float).copy()
         for s in scales:
             for _ in range(iters):
-                Rw, trans, _ = self.step(Rw, trans, s, -1.0, lam_pose=lam_pose, pairs=(template_ids, target_points))
+                Rw, trans, _ = self.step(Rw, trans, s, -1.0, lam_pose=lam_pose, pairs=(template_ids, target_points),
+                                         solve_scale=solve_scale)
         return matrix_to_axis_angle(relative_from_world(self.skel.parents, Rw)), trans
 
     def fit(self, poses, trans, schedule=((0.15, 0.0, 6), (0.06, 0.3, 6), (0.03, 0.5, 6)), shape_iters: int = 0,

@@ -167,7 +167,7 @@ def registered_joints(template, corr) -> np.ndarray:
     V = corr.adapted_vertices if corr.adapted_vertices is not None else template.vertices
     rest = joint_regressor(template) @ V
     _, A = forward_kinematics(template.parents, template.joints, corr.pose, corr.trans)
-    return np.einsum("bij,bj->bi", A[:, :, :3], rest) + A[:, :, 3]
+    return float(getattr(corr, "scale", 1.0)) * (np.einsum("bij,bj->bi", A[:, :, :3], rest) + A[:, :, 3])
 
 
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,
@@ -183,7 +183,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     """
     from .correspondence import correspond
     from .geometry import as_shape, clean, load_geometry
-    from .restpose import recover_rest_pose, unpose
+    from .restpose import recover_rest_pose, scaled_rest_joints, unpose
     from .skeleton_transfer import transfer_skeleton
     from .template import Template, load_template
     from .weights import METHODS, transfer_weights
@@ -214,7 +214,10 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     else:
         joints = transfer_skeleton(tpl, shape, corr, method=skeleton_method)
     step(4)
-    pose, trans, info = recover_rest_pose(tpl, joints, mode=rest_mode, init=(corr.pose, corr.trans))
+    # start from the registration's pose; its translation is re-expressed for the fit's bone-length-scaled
+    # skeleton (the registration's own is in the frame of its global scale)
+    trans0 = joints[0] - scaled_rest_joints(tpl.skeleton, joints)[0]
+    pose, trans, info = recover_rest_pose(tpl, joints, mode=rest_mode, init=(corr.pose, trans0))
     # the fitted joints: the weightless placement handle (game_engine's floor "Root") then agrees with the pose
     joints = np.asarray(info.get("joints", joints))
     rest_points, rest_joints = unpose(shape.points, W, tpl.skeleton, pose, trans, joints=joints)

@@ -183,6 +183,11 @@ def _check_corr(corr, n: int, nT: int, nF: int, B: int) -> dict:
         if trans.shape != (3,) or not np.all(np.isfinite(trans)):
             raise WeightTransferError(f"corr.trans: expected 3 finite numbers, got {np.shape(trans)}")
     out["pose"], out["trans"] = pose, trans
+    sc = _field(corr, "scale")
+    sc = 1.0 if sc is None else float(np.asarray(sc, dtype=np.float64).reshape(-1)[0])
+    if not np.isfinite(sc) or sc <= 0:
+        raise WeightTransferError(f"corr.scale: expected a positive number, got {sc}")
+    out["scale"] = sc
     C = _field(corr, "C")
     if C is not None:
         C = np.asarray(C, dtype=np.float64)
@@ -643,7 +648,7 @@ def _refined(template, target, corr, c, W_T, F, opts, info, accept_distance, acc
         low = c["confidence"] < min_conf * float(np.median(c["confidence"]))
     if c["pose"] is not None:
         t0 = time.perf_counter()
-        Y = np.asarray(template.pose(c["pose"], c["trans"]), dtype=np.float64)
+        Y = c["scale"] * np.asarray(template.pose(c["pose"], c["trans"]), dtype=np.float64)
         al = None
         if align == "affine":
             al = AffineAlignment(Y, F, W_T, template.parents, scale=diag)

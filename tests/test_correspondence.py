@@ -41,8 +41,6 @@ def test_mirrored_target_is_not_flipped(tpl):
     assert np.mean(e_flip < e) < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="issue 3 open: on a re-posed copy the landmark labelling / left-right "
-                   "hypothesis still goes wrong (median error 37 cm measured on this case)")
 def test_reposed_copy(tpl):
     rng = np.random.default_rng(1)
     poses = PoseSampler(tpl.skeleton).sample(rng, "raised")
@@ -51,7 +49,8 @@ def test_reposed_copy(tpl):
     sh = clean(as_shape(P, tpl.faces))
     cor = correspond(tpl, sh)
     e = _err(cor, tpl.vertices[sh.index_map])
-    assert np.median(e) < 0.04, f"median {np.median(e) * 100:.1f} cm"
+    # measured: median 0.9 cm, mean 1.2 cm
+    assert np.median(e) < 0.02 and e.mean() < 0.03, f"median {np.median(e) * 100:.1f} cm, mean {e.mean() * 100:.1f} cm"
 
 
 def test_point_cloud_of_a_known_case(tpl):
