@@ -167,7 +167,7 @@ def zoomout(p2p: np.ndarray, Phi_T, Phi_S, MS, k0: int, k1: int, step: int = 10,
     return C, p2p
 
 
-def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2) -> list[np.ndarray]:
+def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> list[np.ndarray]:
     """Labellings of target tip candidates (>= 5) to the template's 5 tip roles, best first, each followed by its
     left/right mirror: the cheapest ``n_keep`` distinct 5-subsets x permutations (robust L1 of log-ratios of the
     geodesic distance matrices, plus a blob-size term: the head is the big one)."""
@@ -192,7 +192,14 @@ def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2) -> list[np.ndarray]:
         mirrored[[1, 2]] = mirrored[[2, 1]]
         mirrored[[3, 4]] = mirrored[[4, 3]]
         out += [p, mirrored]
-        if len(out) >= 2 * n_keep:
+        if sides:
+            # hands and feet sided independently: touching limbs (hands on thighs) shortcut the hand-foot
+            # distances, so the labels cannot always tell which foot is on the hands' side
+            for q in (p, mirrored):
+                v = q.copy()
+                v[[3, 4]] = v[[4, 3]]
+                out.append(v)
+        if len(out) >= (4 if sides else 2) * n_keep:
             break
     return out
 
@@ -309,15 +316,46 @@ def _spectral(points, faces, k):
 # side of the limb the surface faces, so front/back cannot be confused, and it follows the limb in any pose.
 _RING_LEVELS = (np.arange(0.03, 0.21, 0.025), np.arange(0.02, 0.46, 0.025), np.arange(0.02, 0.46, 0.025),
                 np.arange(0.02, 0.61, 0.025), np.arange(0.02, 0.61, 0.025))
+_TORSO_LEVELS = np.arange(0.22, 0.9, 0.025)
 
 
-def geodesic_rings(fields: np.ndarray, mass: np.ndarray, root_area: float, band: float = 0.012):
+def ring_units(tip_distances: np.ndarray, root_area: float, reference: np.ndarray | None = None) -> np.ndarray:
+    """Length unit of each ring family (head, hand_l, hand_r, foot_l, foot_r, torso).
+
+    The template (``reference=None``) measures every family in sqrt(area); another body measures each limb in
+    proportion to its own length — hand to hand for the arms, foot to foot for the legs, head to feet for the
+    torso — so a ring half-way up the thigh is half-way up the thigh on both, whatever the proportions.
+    ``reference``: the template's (role lengths / sqrt(area)) from :func:`_limb_lengths`."""
+    base = np.full(6, float(root_area))
+    if reference is None:
+        return base
+    ratio = _limb_lengths(tip_distances) / root_area / reference
+    ratio[0] = 1.0
+    # geodesic shortcuts (hands clasped, feet touching) must not wreck a family: stay near the area's measure
+    return base * np.clip(ratio, 0.8, 1.25)
+
+
+def _limb_lengths(D: np.ndarray) -> np.ndarray:
+    return np.array([1.0, D[1, 2], D[1, 2], D[3, 4], D[3, 4], 0.5 * (D[0, 3] + D[0, 4])])
+
+
+def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.012):
     """Ring-averaging matrix (m, n) — row = area-weighted mean over the points whose geodesic distance to one tip
-    is within ``band`` of a level — and the (role, level) key of each row."""
+    is within ``band`` of a level (distances in the family's unit, :func:`ring_units`) — and the (role, level)
+    key of each row."""
     rows, cols, vals, keys = [], [], [], []
-    for r, levels in enumerate(_RING_LEVELS):
-        f = fields[r] / root_area
-        for lev in levels:
+    units = np.broadcast_to(np.asarray(units, float), (6,))
+    F = fields / units[:5, None]
+    # the torso: level sets of the distance to the head, beyond the limbs' own rings (rings of the torso
+    # alone — arm and leg points excluded intrinsically — so their centroids do not move with the limbs)
+    limbs = np.zeros(F.shape[1], bool)
+    for r in range(1, 5):
+        limbs |= F[r] < _RING_LEVELS[r][-1] + 0.02
+    sets = [(r, lev, F[r]) for r, levels in enumerate(_RING_LEVELS) for lev in levels]
+    torso = fields[0] / units[5]
+    sets += [(5, lev, np.where(limbs, np.inf, torso)) for lev in _TORSO_LEVELS]
+    for r, lev, f in sets:
+        if True:
             idx = np.flatnonzero(np.abs(f - lev) < band)
             if len(idx) < 4 or mass[idx].sum() <= 0:
                 continue
@@ -332,6 +370,8 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, root_area: float, band:
     return R, keys
 
 
+_ANCHOR_W = (0.1, 0.0)  # weight of the ring anchors during the hypotheses' registration / the refinement
+_ENERGY_WEIGHT = 5e-4  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
@@ -354,11 +394,19 @@ def _template_data(template: Template):
         fields = np.array([geo(i) for i in tip_idx])
         rootA = float(np.sqrt(mass.sum()))
         rings, keys = geodesic_rings(fields, mass, rootA)
+        lengths = _limb_lengths(fields[:, tip_idx]) / rootA
         basis = cached_basis(V, faces=F, k=SHAPE_K + 1)
         template._cache[key] = dict(tips=tip_idx, fields=fields, rootA=rootA, areas=tip_areas(fields, mass),
+                                    lengths=lengths,
                                     rings=rings, ring_keys={kk: i for i, kk in enumerate(keys)},
                                     Phi=basis.evecs[:, :SHAPE_K + 1], evals=basis.evals[:SHAPE_K + 1])
     return template._cache[key]
+
+
+def _joint_regressor(template: Template):
+    from .skeleton_transfer import joint_regressor
+
+    return joint_regressor(template)
 
 
 def _geodesic_domain(shape, max_points: int, seed: int):
@@ -394,6 +442,50 @@ def _geodesic_domain(shape, max_points: int, seed: int):
     return Ps, None, np.asarray(M.diagonal(), float)
 
 
+def _trimmed_centroids(R: sp.csr_matrix, X: np.ndarray, factor: float = 2.0) -> np.ndarray:
+    """Ring centroids without the ring's outliers: members farther than ``factor`` x the ring's mean distance from
+    its centroid are dropped (where touching limbs bridge the surface, a level set picks up a stray arc on the
+    other limb) and the centroid is recomputed."""
+    R = sp.csr_matrix(R)
+    c = R @ X
+    rows = np.repeat(np.arange(R.shape[0]), np.diff(R.indptr))
+    d = np.linalg.norm(X[R.indices] - c[rows], axis=1)
+    mean_d = np.bincount(rows, weights=R.data * d, minlength=R.shape[0])
+    keep = d <= factor * mean_d[rows] + 1e-12
+    w = np.where(keep, R.data, 0.0)
+    tot = np.bincount(rows, weights=w, minlength=R.shape[0])
+    out = np.zeros_like(c)
+    for a in range(3):
+        out[:, a] = np.bincount(rows, weights=w * X[R.indices, a], minlength=R.shape[0])
+    ok = tot > 0
+    out[ok] /= tot[ok, None]
+    out[~ok] = c[~ok]
+    return out
+
+
+def _arm_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
+    """World rotations with the ``side`` (+1 left, -1 right) upper arm turned (smallest rotation, the whole
+    arm with it) to hang along the pelvis' down direction."""
+    from .fitting import minimal_rotation
+    from .posing import bone_role, bone_side
+
+    arm = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "upperarm" and bone_side(skel.heads[q, 0]) == side]
+    pelvis = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "pelvis"]
+    if not arm:
+        return Rw
+    q = arm[0]
+    down = Rw[pelvis[0] if pelvis else 0] @ np.array([0.0, -1.0, 0.0])
+    # hang slightly outwards, clear of the hip
+    out = Rw[pelvis[0] if pelvis else 0] @ np.array([side, 0.0, 0.0])
+    target = down + 0.15 * out
+    cur = Rw[q] @ (skel.tails[q] - skel.heads[q])
+    Q = minimal_rotation(cur, target)
+    Rw = Rw.copy()
+    sub = skel.descendants(q)
+    Rw[sub] = Q[None] @ Rw[sub]
+    return Rw
+
+
 def _similarity(A: np.ndarray, B: np.ndarray):
     """Scale s, rotation R, translation t minimising ||s R a + t - b||^2 (Umeyama)."""
     from .fitting import kabsch
@@ -406,7 +498,7 @@ def _similarity(A: np.ndarray, B: np.ndarray):
 
 
 def correspond(template: Template, target, *, k: int = 50, landmarks=None, refine: bool = True, seed: int = 0,
-               max_basis_points: int = 6000, n_hypotheses: int = 2, n_registrations: int = 3,
+               max_basis_points: int = 6000, n_hypotheses: int = 2, n_registrations: int = 2,
                progress=None) -> Correspondence:
     """Automatic correspondence between ``template`` and ``target`` (a cleaned :class:`o3dskin.geometry.Shape`,
     or anything :func:`o3dskin.geometry.as_shape` accepts, which is then cleaned).
@@ -464,7 +556,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     tipS, fieldsS = geodesic_tips(geoS, len(Ps), 6, seed=seed)
     aS = tip_areas(fieldsS, ms)
     rootAS = float(np.sqrt(ms.sum()))
-    hyps = label_hypotheses(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["areas"], aS, n_keep=n_hypotheses)
+    hyps = label_hypotheses(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["areas"], aS, n_keep=n_hypotheses,
+                            sides=True)
     info["t_geodesics"] = time.perf_counter() - t0
     # ---- 2. ring pairs and a pose fit per labelling
     V = template.vertices
@@ -473,18 +566,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     j0 = template.joints[0]
     K = SHAPE_K
     reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=3000, seed=seed + 1,
-                          shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"])
-    cands = []
-    for h, perm in enumerate(hyps):
-        RgS, keysS = geodesic_rings(fieldsS[perm], ms, rootAS)
-        both = [(i, td["ring_keys"][kk]) for i, kk in enumerate(keysS) if kk in td["ring_keys"]]
-        iS = np.array([a for a, _ in both], np.int64)
-        ids = np.concatenate([nv + np.array([b for _, b in both], np.int64), td["tips"]])
-        tgt = np.vstack([RgS[iS] @ Ps, Ps[tipS[perm]]])
-        if lm is not None and len(lm):
-            rep = max(1, len(ids) // (4 * len(lm)))
-            ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
-            tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
+                          shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
+                          joint_regressor=_joint_regressor(template))
+    def fit(ids, tgt):
+        """Similarity, then LBS pose + scale on fixed pairs; returns (Rw, trans, scale, pair distances)."""
         s0, R, t = _similarity(reg.V[ids], tgt)
         poses = np.zeros((skel.n_bones, 3))
         poses[0] = matrix_to_axis_angle(R)
@@ -493,14 +578,71 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         poses, trans = reg.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
                                      solve_scale=True)
         Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
-        pair_d = float(np.median(np.linalg.norm(reg.posed(Rw, trans)[0][ids] - tgt, axis=1)))
+        return Rw, trans, reg.scale, np.linalg.norm(reg.posed(Rw, trans)[0][ids] - tgt, axis=1)
+
+    cands = []
+    for h, perm in enumerate(hyps):
+        RgS, keysS = geodesic_rings(fieldsS[perm], ms,
+                                    ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]))
+        both = [(i, td["ring_keys"][kk]) for i, kk in enumerate(keysS) if kk in td["ring_keys"]]
+        iS = np.array([a for a, _ in both], np.int64)
+        ids = np.concatenate([nv + np.array([b for _, b in both], np.int64), td["tips"]])
+        roles = np.concatenate([[keysS[a][0] for a, _ in both], np.arange(5)])
+        tgt = np.vstack([_trimmed_centroids(RgS[iS], Ps), Ps[tipS[perm]]])
+        if lm is not None and len(lm):
+            rep = max(1, len(ids) // (4 * len(lm)))
+            ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
+            roles = np.concatenate([roles, np.full(rep * len(lm), -1)])
+            tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
+        Rw, trans, scale, dist = fit(ids, tgt)
+        dropped = []
+        # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under): its
+        # rings cannot fit; drop that limb (and the torso rings, whose limb mask it spoils) and fit again
+        for _ in range(2):
+            med = np.array([np.median(dist[roles == r]) if np.any(roles == r) else 0.0 for r in range(6)])
+            present = [r for r in range(1, 5) if np.any(roles == r)]
+            worst = max(present, key=lambda r: med[r])
+            others = [med[r] for r in range(5) if r != worst and np.any(roles == r)]
+            if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
+                break
+            keep = (roles != worst) & (roles != 5)
+            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
+            Rw, trans, scale, dist = fit(ids, tgt)
+            dropped.append(TIP_ROLES[worst])
+        for role in dropped:
+            # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down
+            if role.startswith("hand"):
+                Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
+        pair_d = float(np.median(dist))
         info[f"hypothesis_{h}_pairs"] = pair_d
-        cands.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=reg.scale, pair=pair_d))
+        info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == r])), 4) if np.any(roles == r) else None
+                                         for r in range(6)]
+        if dropped:
+            info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
+        cands.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=pair_d))
         if progress:
             progress(h + 1, len(hyps) + n_registrations)
     info["t_pairs"] = time.perf_counter() - t0
     # ---- 3. surface registration of the best few; the best surface fit wins
-    cands.sort(key=lambda c: c["pair"])
+    # a quick surface registration of every labelling (few points, few steps) ranks them; the best few get
+    # the full one
+    screen = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=800, seed=seed + 2,
+                             shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1],
+                             virtual=td["rings"], joint_regressor=_joint_regressor(template))
+    for c in cands:
+        screen.c[:] = 0.0
+        screen.scale = c["scale"]
+        Rw, trans = c["Rw"], c["trans"]
+        for max_d, cmin in ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4)):
+            Rw, trans, _ = screen.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
+                                       anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
+        rel = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:]
+        c["energy"] = float(np.sum(rel ** 2))
+        # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too)
+        c["screen"] = screen.residual(Rw, trans) + _ENERGY_WEIGHT * c["energy"]
+        info[f"hypothesis_{c['h']}_screen"] = c["screen"]
+        info[f"hypothesis_{c['h']}_energy"] = c["energy"]
+    cands.sort(key=lambda c: c["screen"])
     best = None
     schedule = ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4), (0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
     for j, c in enumerate(cands[: max(1, n_registrations)]):
@@ -509,9 +651,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         Rw, trans = c["Rw"], c["trans"]
         for max_d, cmin in schedule:
             Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                    anchors=(c["ids"], c["tgt"]), anchor_weight=0.3, solve_scale=True)
+                                    anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
         res = reg.residual(Rw, trans)
         info[f"hypothesis_{c['h']}_residual"] = res
+        res += _ENERGY_WEIGHT * float(np.sum(matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:] ** 2))
         if best is None or res < best[0]:
             best = (res, c, Rw, trans, reg.c.copy(), reg.scale)
         if progress:
@@ -527,7 +670,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine:
         for max_d, cmin in ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6), (0.015, 0.6), (0.015, 0.6)):
             Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                      anchors=(c["ids"], c["tgt"]), anchor_weight=0.1, solve_scale=True)
+                                      anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[1], solve_scale=True)
         info["registration_rms"] = rms
     poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
     posed = reg.posed(Rw, trans)[0][:nv]

@@ -155,7 +155,7 @@ class LBSRegistration:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, weights: sp.csr_matrix, skeleton: Skeleton,
                  target: np.ndarray, target_normals: np.ndarray, shape_basis: np.ndarray | None = None,
                  shape_evals: np.ndarray | None = None, max_points: int = 6000, seed: int = 0,
-                 virtual: sp.spmatrix | None = None):
+                 virtual: sp.spmatrix | None = None, joint_regressor: sp.spmatrix | None = None):
         self.V = np.asarray(vertices, float)
         self.F = np.asarray(faces, np.int64)
         self.W = sp.csr_matrix(weights)
@@ -181,6 +181,13 @@ class LBSRegistration:
             else np.arange(self.ns)
         self.Phi = shape_basis
         self.evals = shape_evals
+        # joints that follow the rest-shape displacement (J = J0 + R Phi c): limbs change length, not only girth
+        self.JPhi = None
+        if joint_regressor is not None and shape_basis is not None:
+            Jr = sp.csr_matrix(joint_regressor)
+            if Jr.shape != (skeleton.n_bones, self.ns):
+                raise ValueError(f"joint_regressor: expected shape ({skeleton.n_bones}, {self.ns}), got {Jr.shape}")
+            self.JPhi = np.asarray(Jr @ shape_basis[: self.ns])
         self.c = None if shape_basis is None else np.zeros((shape_basis.shape[1], 3))
         self._D = descendant_matrix(skeleton.parents)  # (B, B): row b sums omega over b and its ancestors
         # global scale about the origin, applied after posing: bodies differ in size far beyond what a
@@ -196,9 +203,15 @@ class LBSRegistration:
             return self.V
         return self.V + self.Phi @ self.c
 
+    def rest_joints(self) -> np.ndarray:
+        """The rest joints of the (possibly shape-adapted) template."""
+        if self.c is None or self.JPhi is None:
+            return self.skel.heads
+        return self.skel.heads + self.JPhi @ self.c
+
     def posed(self, Rw: np.ndarray, trans: np.ndarray):
         rel = relative_from_world(self.skel.parents, Rw)
-        G, A = forward_kinematics(self.skel.parents, self.skel.heads, rel, trans)
+        G, A = forward_kinematics(self.skel.parents, self.rest_joints(), rel, trans)
         M = (self.W @ A.reshape(-1, 12)).reshape(-1, 3, 4)
         X = self._rest()
         P = self.scale * (np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3])
@@ -274,7 +287,13 @@ class LBSRegistration:
         if solve_shape and self.Phi is not None:
             a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = s R^T n
             Ph = self.Phi[vi]
-            cols.append((a[:, :, None] * Ph[:, None, :]).reshape(len(vi), -1))  # order (axis, k)
+            Jc = a[:, :, None] * Ph[:, None, :]  # (m, 3, k): the vertex's own displacement
+            if self.JPhi is not None:
+                # ... and the joints': translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a
+                Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
+                u = s * np.einsum("mi,bij->mbj", nn, Rp - Rw)  # (m, B, 3)
+                Jc = Jc + np.einsum("mbj,bk->mjk", u * Sd[:, :, None], self.JPhi)
+            cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
         if solve_scale:
             cols.append(np.sum(P[vi] * nn, 1, keepdims=True) / s)
         J = np.hstack(cols)

@@ -1,0 +1,54 @@
+"""LBS registration internals (o3dskin.fitting)."""
+import numpy as np
+
+from o3dskin.fitting import LBSRegistration, world_from_relative
+from o3dskin.skeleton import axis_angle_to_matrix
+from o3dskin.skeleton_transfer import joint_regressor
+from o3dskin.template import load_template
+
+
+def _setup(with_joints: bool):
+    tpl = load_template()
+    rng = np.random.default_rng(0)
+    n = tpl.n_vertices
+    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)),
+                          shape_basis=Phi, shape_evals=np.ones(6),
+                          joint_regressor=joint_regressor(tpl) if with_joints else None)
+    Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.3, size=(tpl.skeleton.n_bones, 3))))
+    return tpl, reg, Rw, rng
+
+
+def test_shape_and_scale_steps_recover_a_known_deformation():
+    """Gauss-Newton on fixed pairs recovers rest-shape coefficients (whose joints move with the shape) and the
+    global scale of a target made with them: the shape Jacobian includes the joints' motion."""
+    tpl, reg, Rw, rng = _setup(True)
+    trans = np.array([0.1, 0.0, -0.2])
+    c_true = rng.normal(scale=1.0, size=reg.c.shape)
+    reg.c[:] = c_true
+    reg.scale = 1.15
+    target = reg.posed(Rw, trans)[0][: tpl.n_vertices].copy()
+    moved = np.abs(reg.rest_joints() - tpl.joints).max()
+    assert moved > 0.005  # the joints really follow the shape
+    reg.c[:] = 0.0
+    reg.scale = 1.0
+    ids = np.arange(tpl.n_vertices)
+    for _ in range(3):  # Gauss-Newton converges in a few steps only with the exact Jacobian
+        Rw, trans, _ = reg.step(Rw, trans, 1.0, -1.0, lam_pose=1e-9, solve_shape=True, lam_shape=1e-9,
+                                pairs=(ids, target), solve_scale=True)
+    P = reg.posed(Rw, trans)[0][: tpl.n_vertices]
+    assert np.abs(P - target).max() < 1e-4
+    np.testing.assert_allclose(reg.c, c_true, atol=1e-2)
+    assert abs(reg.scale - 1.15) < 1e-3
+
+
+def test_virtual_points_are_pair_only():
+    tpl, reg, Rw, _ = _setup(False)
+    import scipy.sparse as sp
+
+    R = sp.csr_matrix(np.full((1, tpl.n_vertices), 1.0 / tpl.n_vertices))
+    reg2 = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones_like(tpl.vertices),
+                           virtual=R)
+    assert reg2.rest_vertices().shape == tpl.vertices.shape
+    np.testing.assert_allclose(reg2.V[-1], tpl.vertices.mean(0), atol=1e-12)
+    assert reg2.tsel.max() < tpl.n_vertices  # never in closest-point pairs
