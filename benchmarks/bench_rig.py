@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
 import os
 import sys
 import time
@@ -42,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from o3dskin.basis import default_cache_dir  # noqa: E402
-from o3dskin.correspondence import Correspondence, correspond  # noqa: E402
+from _cases import auto_correspondence, gt_correspondence  # noqa: E402
 from o3dskin.fitting import core_joints, pose_from_joints  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
 from o3dskin.lbs import lbs  # noqa: E402
@@ -55,55 +54,15 @@ from o3dskin.template import load_template  # noqa: E402
 KINDS = ("same", "remeshed", "cloud")
 STYLES = ("apose", "relaxed", "raised", "action", "contact", "walk")
 OK_MAP_MM = 30.0
-CORR_FIELDS = ("C", "p2p", "template_tri", "template_bary", "confidence", "pose", "trans", "template_points")
 
 
 # ------------------------------------------------------------------------------------------------ maps
-def gt_correspondence(case, shape, template) -> Correspondence:
-    im = shape.index_map
-    tri = case.template_tri[im]
-    bary = case.template_bary[im]
-    p2p = template.faces[tri, np.argmax(bary, 1)]
-    return Correspondence(C=None, p2p=p2p, template_tri=tri, template_bary=bary, confidence=np.ones(len(im)),
-                          pose=case.poses, trans=case.trans, template_points=case.template_points[im])
 
 
-# the source the running process imported (a file edited during a long run must not key results of the old code)
-_CODE = b"".join((REPO / "o3dskin" / f).read_bytes() for f in ("correspondence.py", "fitting.py", "basis.py",
-                                                               "geometry.py") if (REPO / "o3dskin" / f).exists())
 
 
-def _corr_key(shape, seed: int) -> str:
-    h = hashlib.sha1(_CODE)
-    h.update(np.ascontiguousarray(shape.points).tobytes())
-    h.update(np.ascontiguousarray(shape.faces).tobytes())
-    h.update(str(seed).encode())
-    return h.hexdigest()[:20]
 
 
-def auto_correspondence(template, shape, seed: int, cache: Path | None) -> Correspondence:
-    path = None
-    if cache is not None:
-        cache.mkdir(parents=True, exist_ok=True)
-        path = cache / f"corr-{_corr_key(shape, seed)}.npz"
-        if path.exists():
-            with np.load(path, allow_pickle=False) as z:
-                corr = Correspondence(**{k: z[k] for k in CORR_FIELDS})
-                corr.info = {"t_total": float(z["t_total"]), "cached": True}
-            return corr
-    t0 = time.perf_counter()
-    corr = correspond(template, shape, seed=seed)
-    dt = time.perf_counter() - t0
-    corr.info.setdefault("t_total", dt)
-    if path is not None:
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        try:
-            np.savez(tmp, **{k: np.asarray(getattr(corr, k)) for k in CORR_FIELDS}, t_total=dt)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-    return corr
 
 
 # ------------------------------------------------------------------------------------------------ references

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
 import os
 import sys
 import time
@@ -32,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from o3dskin.basis import compute_basis, default_cache_dir  # noqa: E402
-from o3dskin.correspondence import Correspondence, correspond  # noqa: E402
+from _cases import auto_correspondence, gt_correspondence  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
 from o3dskin.posing import bone_role  # noqa: E402
 from o3dskin.synth import Generator  # noqa: E402
@@ -42,55 +41,12 @@ from o3dskin.weights import transfer_weights, weight_errors  # noqa: E402
 KINDS = ("same", "remeshed", "cloud")
 STYLES = ("apose", "relaxed", "raised", "action", "contact", "walk")
 ROWS = ("p2p", "functional-raw", "functional", "coordinate", "refined", "refined+rest")
-CORR_FIELDS = ("C", "p2p", "template_tri", "template_bary", "confidence", "pose", "trans", "template_points")
 
 
-def gt_correspondence(case, shape, template) -> Correspondence:
-    """The generator's true map as a Correspondence (C is rebuilt from p2p by the weight transfer)."""
-    im = shape.index_map
-    tri = case.template_tri[im]
-    bary = case.template_bary[im]
-    p2p = template.faces[tri, np.argmax(bary, 1)]
-    return Correspondence(C=None, p2p=p2p, template_tri=tri, template_bary=bary, confidence=np.ones(len(im)),
-                          pose=case.poses, trans=case.trans, template_points=case.template_points[im])
 
 
-def _corr_key(shape, seed: int) -> str:
-    h = hashlib.sha1()
-    h.update((REPO / "o3dskin" / "correspondence.py").read_bytes())
-    fit = REPO / "o3dskin" / "fitting.py"
-    if fit.exists():
-        h.update(fit.read_bytes())
-    h.update(np.ascontiguousarray(shape.points).tobytes())
-    h.update(np.ascontiguousarray(shape.faces).tobytes())
-    h.update(str(seed).encode())
-    return h.hexdigest()[:20]
 
 
-def auto_correspondence(template, shape, seed: int, cache: Path | None):
-    """correspond() with a disk cache; returns (corr, seconds of the uncached run or nan if cached)."""
-    path = None
-    if cache is not None:
-        cache.mkdir(parents=True, exist_ok=True)
-        path = cache / f"corr-{_corr_key(shape, seed)}.npz"
-        if path.exists():
-            with np.load(path, allow_pickle=False) as z:
-                corr = Correspondence(**{k: z[k] for k in CORR_FIELDS})
-                corr.info = {"t_total": float(z["t_total"])}
-            return corr
-    t0 = time.perf_counter()
-    corr = correspond(template, shape, seed=seed)
-    dt = time.perf_counter() - t0
-    corr.info.setdefault("t_total", dt)
-    if path is not None:
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        try:
-            np.savez(tmp, **{k: np.asarray(getattr(corr, k)) for k in CORR_FIELDS}, t_total=dt)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-    return corr
 
 
 def bone_groups(names):

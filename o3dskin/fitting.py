@@ -210,19 +210,35 @@ class LBSRegistration:
         return self.skel.heads + self.JPhi @ self.c
 
     def posed(self, Rw: np.ndarray, trans: np.ndarray):
-        rel = relative_from_world(self.skel.parents, Rw)
-        G, A = forward_kinematics(self.skel.parents, self.rest_joints(), rel, trans)
+        """(posed points, blended (n, 3, 4) transforms, (B, 4, 4) bone transforms) for world rotations ``Rw``.
+
+        Same as :func:`o3dskin.skeleton.forward_kinematics` on the relative rotations, vectorised over bones:
+        posed head g_q = j_0 + trans + sum over q's chain of Rw_parent(a) (j_a - j_parent(a))."""
+        J = self.rest_joints()
+        par = self.skel.parents
+        o = np.zeros_like(J)
+        o[1:] = np.einsum("bij,bj->bi", Rw[par[1:]], J[1:] - J[par[1:]])
+        g = J[0] + np.asarray(trans, float) + self._D @ o
+        A = np.empty((len(J), 3, 4))
+        A[:, :, :3] = Rw
+        A[:, :, 3] = g - np.einsum("bij,bj->bi", Rw, J)
+        G = np.zeros((len(J), 4, 4))
+        G[:, :3, :3] = Rw
+        G[:, :3, 3] = g
+        G[:, 3, 3] = 1.0
         M = (self.W @ A.reshape(-1, 12)).reshape(-1, 3, 4)
         X = self._rest()
         P = self.scale * (np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3])
         return P, M, G
 
-    @staticmethod
-    def vertex_normals(P: np.ndarray, F: np.ndarray) -> np.ndarray:
+    def vertex_normals(self, P: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """Area-weighted vertex normals of the posed surface (``F`` must be this registration's faces)."""
+        if getattr(self, "_vf", None) is None:
+            nF = len(self.F)
+            self._vf = sp.csr_matrix((np.ones(3 * nF), (self.F.T.ravel(), np.tile(np.arange(nF), 3))),
+                                     shape=(len(self.V), nF))
         fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
-        vn = np.zeros_like(P)
-        for k in range(3):
-            np.add.at(vn, F[:, k], fn)
+        vn = self._vf @ fn
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
     def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float):
@@ -291,8 +307,9 @@ class LBSRegistration:
             if self.JPhi is not None:
                 # ... and the joints': translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a
                 Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                u = s * np.einsum("mi,bij->mbj", nn, Rp - Rw)  # (m, B, 3)
-                Jc = Jc + np.einsum("mbj,bk->mjk", u * Sd[:, :, None], self.JPhi)
+                Bn = len(Rw)
+                u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * Bn)).reshape(-1, Bn, 3)  # (m, B, 3)
+                Jc = Jc + np.matmul(np.transpose(u * Sd[:, :, None], (0, 2, 1)), self.JPhi)  # (m, 3, k)
             cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
         if solve_scale:
             cols.append(np.sum(P[vi] * nn, 1, keepdims=True) / s)
