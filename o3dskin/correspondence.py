@@ -174,19 +174,30 @@ def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> li
     m = len(DS)
     iu = np.triu_indices(5, 1)
     lt = np.log(np.maximum(DT[iu], 1e-9))
-    cands = []
-    for subset in itertools.combinations(range(m), 5):
-        for perm in itertools.permutations(subset):
-            p = np.array(perm)
-            d = np.log(np.maximum(DS[np.ix_(p, p)][iu], 1e-9)) - lt
-            c = np.abs(d - np.median(d)).sum() + 2.0 * np.abs(np.log(aS[p] / aT)).sum()
-            cands.append((c, p))
-    cands.sort(key=lambda x: x[0])
+    perms = np.array([p for subset in itertools.combinations(range(m), 5) for p in itertools.permutations(subset)])
+    dS = np.log(np.maximum(DS[perms[:, iu[0]], perms[:, iu[1]]], 1e-9)) - lt  # (P, 10)
+    dev = np.abs(dS - np.median(dS, axis=1, keepdims=True))
+    blob = 2.0 * np.abs(np.log(aS[perms] / aT))  # (P, 5)
+    full = dev.sum(1) + blob.sum(1)
+    # the same with one tip allowed to be wrong (a hand fused with a thigh is no extremity: its candidate is
+    # some other point): its 4 distances and its blob term left out, whichever tip that is
+    inc = np.zeros((5, 10), bool)
+    for e, (a, b) in enumerate(zip(*iu)):
+        inc[a, e] = inc[b, e] = True
+    trimmed = np.min(dev.sum(1)[:, None] - dev @ inc.T.astype(float) + blob.sum(1)[:, None] - blob, axis=1) * 10 / 6
     out, seen = [], set()
-    for c, p in cands:
+    # alternate the two rankings: the best labelling of each, then the next, ...
+    rankings = [iter(np.argsort(full, kind="stable")), iter(np.argsort(trimmed, kind="stable"))]
+    turn = 0
+    while len(out) < (4 if sides else 2) * n_keep:
+        try:
+            p = perms[next(rankings[turn % 2])]
+        except StopIteration:
+            break
         key = tuple(sorted([tuple(p[[1, 2]]), tuple(p[[2, 1]])])) + (p[0],) + tuple(sorted(p[[3, 4]]))
         if key in seen:
             continue
+        turn += 1
         seen.add(key)
         mirrored = p.copy()
         mirrored[[1, 2]] = mirrored[[2, 1]]
@@ -199,8 +210,6 @@ def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> li
                 v = q.copy()
                 v[[3, 4]] = v[[4, 3]]
                 out.append(v)
-        if len(out) >= (4 if sides else 2) * n_keep:
-            break
     return out
 
 
@@ -580,7 +589,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
         return Rw, trans, reg.scale, np.linalg.norm(reg.posed(Rw, trans)[0][ids] - tgt, axis=1)
 
-    cands = []
+    cands, seen = [], set()
     for h, perm in enumerate(hyps):
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
                                     ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]))
@@ -619,6 +628,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                          for r in range(6)]
         if dropped:
             info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
+        key = tuple(int(perm[r]) if np.any(roles == r) else -1 for r in range(5))
+        if key in seen:  # the same labelling once its unusable limbs are dropped
+            continue
+        seen.add(key)
         cands.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=pair_d))
         if progress:
             progress(h + 1, len(hyps) + n_registrations)
