@@ -2,6 +2,7 @@
 """Correspondence benchmark (issue 3): mean error (cm, template rest space), left/right-flipped fraction, time.
 
     python benchmarks/bench_correspondence.py [--n 12] [--seed 0]
+    python benchmarks/bench_correspondence.py --million      # one 1M-point cloud: time and peak memory
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
 styles cycled, self-contact and walk frames included). A point counts as flipped when its mapped template point
@@ -22,8 +23,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=12, help="cases per kind")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--million", action="store_true", help="only time one 1M-point cloud (and its peak memory)")
     a = ap.parse_args()
     tpl = load_template()
+    if a.million:
+        return million(tpl, a.seed)
     gen = Generator(a.seed)
     styles = ["apose", "relaxed", "raised", "action", "contact", "walk"]
     rows = []
@@ -49,6 +53,22 @@ def main():
         fl = np.array([x[4] for x in r])
         t = np.array([x[5] for x in r])
         print(f"| {kind} | {len(r)} | {err.mean():.2f} | {np.median(err):.2f} | {int(np.sum(fl > 0.5))} | {np.median(t):.1f} |")
+
+
+def million(tpl, seed: int) -> None:
+    import resource
+
+    c = Generator(seed).case(0, kind="cloud", style="action", n_points=1_000_000)
+    correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))  # template caches
+    t0 = time.perf_counter()
+    sh = clean(as_shape(c.points, None))
+    t1 = time.perf_counter()
+    cor = correspond(tpl, sh, seed=seed)
+    t2 = time.perf_counter()
+    e = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    print(f"1M-point cloud ({sh.n_points} points after cleaning): clean {t1 - t0:.1f} s, correspond {t2 - t1:.1f} s, "
+          f"total {t2 - t0:.1f} s, mean error {e.mean() * 100:.2f} cm, peak memory {peak:.1f} GiB")
 
 
 if __name__ == "__main__":
