@@ -770,7 +770,7 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
 
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
-                         report: dict, neighbours: np.ndarray, orient_max: int = 50_000) -> np.ndarray:
+                         report: dict, neighbours: np.ndarray, orient_max: int = 15_000) -> np.ndarray:
     import open3d as o3d
     n = len(points)
     use_given = False
