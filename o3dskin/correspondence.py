@@ -1,19 +1,19 @@
-"""Automatic template -> target correspondence: functional map, point-to-point map, surface embedding.
+"""Automatic template -> target correspondence: point-to-point map, surface embedding, functional map.
 
-Pipeline (no user input needed; optional landmark pairs):
+No user input needed (optional landmark pairs). In order (details in :func:`correspond`):
 
-1. spectral bases of template and target (:mod:`o3dskin.basis`: robust-laplacian, meshes and point clouds alike);
-2. automatic extremity landmarks (head, hands, feet): farthest-point sampling in the *geodesic* metric
-   (heat method, potpourri3d), labelled by matching the geodesic distance matrix to the template's — this
-   leaves one ambiguity, the left/right mirror, kept as two hypotheses;
-3. for each hypothesis a functional map from landmark-distance descriptors with Laplacian commutativity, then
-   ZoomOut refinement; the joints carried by the map give a skeleton pose of the template
-   (:func:`o3dskin.fitting.pose_from_joints`), and the hypothesis whose posed template fits the target surface
-   best wins — a left/right flip cannot fit, since the template would have to face backwards;
-4. extrinsic refinement: LBS registration of the posed template to the target surface
-   (:class:`o3dskin.fitting.LBSRegistration`), then each target point is embedded on the template's rest
-   surface through the closest point of the registered template (triangle + barycentric), with a confidence
-   from distance and normal agreement.
+1. geodesic extremities of the target (heat method, potpourri3d: meshes and point clouds alike) labelled head /
+   hands / feet by their geodesic distance matrix and blob sizes, as several hypotheses (left/right mirrors,
+   feet sided independently, one tip allowed to be wrong);
+2. for each hypothesis, geodesic *rings* around the tips (level sets of the distance, measured in each limb's
+   own length) paired with the template's: their centroids lie on the limb axes, so an LBS pose + scale fit to
+   them places every limb without front/back ambiguity;
+3. a quick surface registration ranks the hypotheses (a mirrored labelling is a body facing backwards: it
+   cannot fit), the best are registered in full (:class:`o3dskin.fitting.LBSRegistration`: pose, global
+   scale, low-frequency rest-shape displacement with joints that follow it);
+4. every target point is embedded on the template's rest surface through the closest point of the registered
+   template (triangle + barycentric), with a confidence; the functional map ``C`` is that point map's,
+   ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access.
 """
 from __future__ import annotations
 
@@ -30,24 +30,8 @@ from .template import Template
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
 
 
-# ------------------------------------------------------------------------------------------------ spectral helpers
-def laplacian(points: np.ndarray, faces: np.ndarray | None):
-    import robust_laplacian
-
-    if faces is not None and len(faces):
-        L, M = robust_laplacian.mesh_laplacian(np.asarray(points, float), np.asarray(faces, np.int64))
-    else:
-        L, M = robust_laplacian.point_cloud_laplacian(np.asarray(points, float), n_neighbors=30)
-    return sp.csr_matrix(L), sp.csr_matrix(M)
 
 
-def eigenbasis(L, M, k: int):
-    from scipy.sparse.linalg import eigsh
-
-    Ms = M / M.diagonal().sum()  # unit total area: eigenvalues comparable across shapes
-    evals, evecs = eigsh(L, k=k, M=Ms, sigma=-1e-6, which="LM")
-    order = np.argsort(evals)
-    return np.maximum(evals[order], 0.0), evecs[:, order], Ms
 
 
 class HeatGeodesics:
@@ -125,46 +109,12 @@ def tip_areas(fields: np.ndarray, mass: np.ndarray, radius: float = 0.15) -> np.
     return np.array([mass[f < radius * np.sqrt(A)].sum() / A for f in fields])
 
 
-def fmap_from_descriptors(evals_T, A, evals_S, Bd, alpha: float = 1e-3) -> np.ndarray:
-    """C (kS x kT) minimising ||C A - B||^2 + alpha ||C Lambda_T - Lambda_S C||^2 (row-wise closed form)."""
-    kS, kT = len(evals_S), len(evals_T)
-    AAt = A @ A.T
-    C = np.zeros((kS, kT))
-    scale = np.trace(AAt) / kT
-    for i in range(kS):
-        D = (evals_T - evals_S[i]) ** 2
-        C[i] = np.linalg.solve(AAt + alpha * scale * np.diag(D / max(D.max(), 1e-12) * kT), A @ Bd[i])
-    return C
 
 
-def nearest_rows(X: np.ndarray, Y: np.ndarray, chunk: int = 2048) -> np.ndarray:
-    """For each row of Y, the index of the nearest row of X (brute force in float32: spectral embeddings are
-    too high-dimensional for KD-trees)."""
-    X32 = np.ascontiguousarray(X, dtype=np.float32)
-    xx = np.einsum("ij,ij->i", X32, X32)
-    out = np.empty(len(Y), np.int64)
-    for a in range(0, len(Y), chunk):
-        Yc = np.asarray(Y[a:a + chunk], dtype=np.float32)
-        out[a:a + chunk] = np.argmin(xx[None, :] - 2.0 * (Yc @ X32.T), axis=1)
-    return out
 
 
-def p2p_from_fmap(C: np.ndarray, Phi_T: np.ndarray, Phi_S: np.ndarray, candidates: np.ndarray | None = None) -> np.ndarray:
-    """For each target point, the template vertex whose mapped spectral embedding is nearest (searched among
-    ``candidates`` template vertices when given: an even subsample is plenty for a dense map)."""
-    kS, kT = C.shape
-    if candidates is None:
-        return nearest_rows(Phi_T[:, :kT] @ C.T, Phi_S[:, :kS])
-    return candidates[nearest_rows(Phi_T[candidates, :kT] @ C.T, Phi_S[:, :kS])]
 
 
-def zoomout(p2p: np.ndarray, Phi_T, Phi_S, MS, k0: int, k1: int, step: int = 10, candidates=None):
-    """ZoomOut (Melzi et al. 2019): alternate C from the point map and the point map from C, growing k."""
-    C = None
-    for k in range(k0, k1 + 1, step):
-        C = Phi_S[:, :k].T @ (MS @ Phi_T[p2p, :k])
-        p2p = p2p_from_fmap(C, Phi_T, Phi_S, candidates)
-    return C, p2p
 
 
 def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> list[np.ndarray]:
@@ -313,10 +263,6 @@ def _template_basis(template: Template, k: int):
     return template._cache[key]
 
 
-def _spectral(points, faces, k):
-    L, M = laplacian(points, faces)
-    ev, Phi, Mn = eigenbasis(L, M, k)
-    return ev, Phi, Mn, M.diagonal()
 
 
 # ------------------------------------------------------------------------------------------------ geodesic rings
@@ -677,9 +623,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     res, c, Rw, trans, shape_c, scale = best
     reg.c[:] = shape_c
     reg.scale = scale
-    from scipy.spatial import cKDTree as _Tree
 
-    tip_full = _Tree(P).query(Ps[tipS[c["perm"]]])[1]
+
+    tip_full = cKDTree(P).query(Ps[tipS[c["perm"]]])[1]
     info.update(hypothesis=c["h"], tips_target=tip_full.tolist(), t_map=time.perf_counter() - t0)
     # ---- 4. refinement and embedding
     if refine:

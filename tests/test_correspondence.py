@@ -87,3 +87,27 @@ def test_two_far_apart_bodies_rejected(tpl):
 def test_landmarks_are_validated(tpl):
     with pytest.raises(ValueError, match="landmarks"):
         correspond(tpl, tpl.vertices[::3], landmarks=[[0, 10**7]])
+
+
+def test_scaled_turned_copy_finds_its_size(tpl):
+    """A 1.25x larger copy, turned and moved: near-identity map, and the registration's scale is the size."""
+    from o3dskin.skeleton import axis_angle_to_matrix
+
+    R = axis_angle_to_matrix(np.array([0.0, 2.5, 0.0]))
+    V = 1.25 * tpl.vertices @ R.T + [1.0, 0.2, -3.0]
+    sh = clean(as_shape(V, tpl.faces))
+    cor = correspond(tpl, sh)
+    e = _err(cor, tpl.vertices[sh.index_map])
+    assert e.mean() < 0.01, f"mean {e.mean() * 100:.1f} cm"
+    assert abs(cor.scale - 1.25) < 0.03
+
+
+def test_geodesic_rings_are_averages(tpl):
+    from o3dskin.correspondence import _template_data
+
+    td = _template_data(tpl)
+    R = td["rings"]
+    assert R.shape[1] == tpl.n_vertices and R.shape[0] > 100
+    np.testing.assert_allclose(np.asarray(R.sum(axis=1)).ravel(), 1.0, atol=1e-9)
+    roles = {k[0] for k in td["ring_keys"]}
+    assert roles == {0, 1, 2, 3, 4, 5}  # head, hands, feet, torso

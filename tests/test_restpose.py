@@ -2,7 +2,6 @@
 import numpy as np
 import pytest
 
-from o3dskin.correspondence import Correspondence
 from o3dskin.lbs import lbs
 from o3dskin.restpose import (MODES, Markers, RestPoseError, fk_residuals, recover_rest_pose,
                               rest_joints_from_pose, rest_skeleton, twist_angles, unpose)
@@ -10,6 +9,8 @@ from o3dskin.skeleton import axis_angle_to_matrix, forward_kinematics
 from o3dskin.skeleton_transfer import skinned_bones, surface_markers, transfer_skeleton
 from o3dskin.synth import Generator
 from o3dskin.template import load_template
+
+from _gt import gt_corr
 
 
 @pytest.fixture(scope="module")
@@ -22,10 +23,6 @@ def gen():
     return Generator(0)
 
 
-def gt_corr(case) -> Correspondence:
-    return Correspondence(C=None, p2p=None, template_tri=case.template_tri, template_bary=case.template_bary,
-                          confidence=np.ones(case.n_points), pose=None, trans=None,
-                          template_points=case.template_points)
 
 
 def _fd(res, x, eps=1e-6):

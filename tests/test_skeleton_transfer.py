@@ -9,6 +9,8 @@ from o3dskin.skeleton_transfer import (SkeletonTransferError, coverage, inside_t
 from o3dskin.synth import Generator
 from o3dskin.template import load_template
 
+from _gt import gt_corr
+
 
 @pytest.fixture(scope="module")
 def tpl():
@@ -20,11 +22,6 @@ def gen():
     return Generator(0)
 
 
-def gt_corr(case) -> Correspondence:
-    """The ground-truth correspondence of a generated case (so the tests test the transfer, not the map)."""
-    n = case.n_points
-    return Correspondence(C=None, p2p=None, template_tri=case.template_tri, template_bary=case.template_bary,
-                          confidence=np.ones(n), pose=None, trans=None, template_points=case.template_points)
 
 
 def test_regressor_reproduces_template_and_is_cached(tpl):

@@ -12,6 +12,8 @@ from o3dskin.correspondence import Correspondence
 from o3dskin.geometry import Shape, as_shape, clean
 from o3dskin.synth import Generator
 from o3dskin.template import load_template
+
+from _gt import gt_corr as _gt_corr
 from o3dskin.weights import METHODS, WeightTransferError, inpaint_weights, transfer_weights, weight_errors
 
 K = 30  # eigenfunctions: enough for the tests, fast
@@ -32,13 +34,10 @@ def basis_T(tpl):
     return compute_basis(tpl.vertices, tpl.faces, k=K)
 
 
+
 def gt_corr(case, shape, template) -> Correspondence:
     """The generator's true correspondence, in the cleaned target's point order."""
-    im = shape.index_map
-    tri, bary = case.template_tri[im], case.template_bary[im]
-    return Correspondence(C=None, p2p=template.faces[tri, np.argmax(bary, 1)], template_tri=tri, template_bary=bary,
-                          confidence=np.ones(len(im)), pose=case.poses, trans=case.trans,
-                          template_points=case.template_points[im])
+    return _gt_corr(case, shape, template, with_pose=True)
 
 
 def assert_valid(W, n, B, max_k=None):
