@@ -258,7 +258,38 @@ def time_60k(template, seed: int) -> str:
         t["unpose"] = time.perf_counter() - t0
         lines.append(f"  run {rep + 1}: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items())
                      + f", total {sum(t.values()):.2f} s")
+    lines.append(rig_60k(template, seed))
     return "\n".join(lines)
+
+
+def rig_60k(template, seed: int, n: int = 6) -> str:
+    """End to end on 60k-point clouds (one per pose style): rig() in this process (template caches warm, as in
+    a long-running service), and the `o3dskin rig` command in a fresh interpreter (imports and caches included)."""
+    import subprocess
+    import tempfile
+
+    from o3dskin.rig import rig
+
+    gen = Generator(seed + 7)
+    styles = ("apose", "relaxed", "raised", "action", "contact", "walk")
+    rig(clean(as_shape(template.vertices, template.faces)), template)  # warm the template caches
+    t_api, t_cli = [], []
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(n):
+            c = gen.case(i, kind="cloud", style=styles[i % len(styles)], n_points=60000)
+            src = Path(d) / f"t{i}.ply"
+            import open3d as o3d
+
+            o3d.io.write_point_cloud(str(src), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(c.points)))
+            t0 = time.perf_counter()
+            rig(c.points, template, seed=i)
+            t_api.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "o3dskin.cli", "rig", str(src), "-o", str(Path(d) / f"t{i}.npz")],
+                           check=True, capture_output=True)
+            t_cli.append(time.perf_counter() - t0)
+    return (f"rig() of a 60k-point cloud, {n} poses: median {np.median(t_api):.2f} s (max {max(t_api):.2f}); "
+            f"`o3dskin rig` in a fresh interpreter: median {np.median(t_cli):.2f} s (max {max(t_cli):.2f})")
 
 
 def main(argv=None):

@@ -167,8 +167,6 @@ def _motion(rig, args, template=None):
 
 # ------------------------------------------------------------------------------------------------ commands
 def cmd_rig(a) -> int:
-    from .animate import export_glb
-
     target = _input_file(a.target, "target")
     out = _output_file(a.out, RIG_OUTPUTS)
     if a.landmarks is not None:
@@ -189,6 +187,8 @@ def cmd_rig(a) -> int:
     if out.suffix.lower() == ".npz":
         r.save(out)
     else:
+        from .animate import export_glb  # only for .glb output: the animation stack costs ~0.4 s to import
+
         export_glb(r, out)
     kind = "mesh" if r.is_mesh else "point cloud"
     print(f"rigged {target.name} ({r.n_points} points, {kind}) with {tpl.name} ({len(r.bone_names)} bones, "

@@ -329,6 +329,9 @@ _ANCHOR_W = (0.1, 0.0)  # weight of the ring anchors during the hypotheses' regi
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
 _REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6), (0.015, 0.6), (0.015, 0.6))  # (max pair distance, min cos)
 _LAM_SHAPE_FINAL = 1e-3
+_REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
+_REFINE_POINTS = 4000  # ... and for the final refinement
+_CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
@@ -522,7 +525,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     skel = template.skeleton
     j0 = template.joints[0]
     K = SHAPE_K
-    reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=3000, seed=seed + 1,
+    reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
                           joint_regressor=_joint_regressor(template))
     def fit(ids, tgt):
@@ -606,7 +609,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     cands.sort(key=lambda c: c["screen"])
     best = None
     schedule = ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4), (0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
-    for j, c in enumerate(cands[: max(1, n_registrations)]):
+    n_full = max(1, n_registrations)
+    if len(cands) > 1 and cands[0]["screen"] < _CLEAR_WIN * cands[1]["screen"]:
+        n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
+    info["full_registrations"] = n_full
+    for j, c in enumerate(cands[:n_full]):
         reg.c[:] = 0.0
         reg.scale = c["scale"]
         Rw, trans = c["Rw"], c["trans"]
@@ -621,6 +628,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_registrations)
     res, c, Rw, trans, shape_c, scale = best
+    if refine and _REFINE_POINTS != _REG_POINTS:  # the final steps on a denser sample
+        reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REFINE_POINTS,
+                              seed=seed + 3, shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1],
+                              virtual=td["rings"], joint_regressor=_joint_regressor(template))
     reg.c[:] = shape_c
     reg.scale = scale
 

@@ -770,7 +770,7 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
 
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
-                         report: dict, neighbours: np.ndarray, orient_max: int = 15_000) -> np.ndarray:
+                         report: dict, neighbours: np.ndarray, orient_max: int = 12_000) -> np.ndarray:
     import open3d as o3d
     n = len(points)
     use_given = False
@@ -1014,7 +1014,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         # neighbours of kept points, re-indexed (neighbours in dropped islands fall back to the point itself)
         nbr = new_of_slot[knn[1][kv]]
         nbr = np.where(nbr >= 0, nbr, np.arange(len(kv))[:, None])
-        N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr)
+        # 16 nearest points for the tangent planes (the components needed the wider 30)
+        N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr[:, :16])
     colors = s.colors[Worig[kv]] if s.colors is not None else None
 
     # -- compose with the incoming shape's own bookkeeping ---------------------------------------------

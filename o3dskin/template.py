@@ -224,7 +224,19 @@ def _atomic_savez(path: Path, data: dict) -> None:
     if path.suffix != ".npz":
         raise ValueError(f"{path}: expected a .npz file name")
     with atomic_output(path) as tmp:
-        np.savez_compressed(tmp, **data)
+        _savez_fast(tmp, data)
+
+
+def _savez_fast(path, data: dict, level: int = 1) -> None:
+    """``np.savez_compressed`` at zlib level 1: a readable .npz, 3-4x faster to write than level 6, ~10% larger."""
+    import zipfile
+
+    from numpy.lib import format as npformat
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
+        for name, value in data.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                npformat.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
 # ======================================================================================================
