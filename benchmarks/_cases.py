@@ -16,7 +16,7 @@ from o3dskin.correspondence import Correspondence, correspond  # noqa: E402
 
 # arrays a cached correspondence keeps (C is the point map's and is rebuilt lazily from the bases)
 CORR_FIELDS = ("p2p", "template_tri", "template_bary", "confidence", "pose", "trans", "template_points",
-               "adapted_vertices", "scale")
+               "adapted_vertices", "scale", "registered_vertices", "registered_joints")
 
 # the source the running process imported (a file edited during a long run must not key results of the old code)
 _CODE = b"".join((REPO / "o3dskin" / f).read_bytes()

@@ -201,6 +201,8 @@ class Correspondence:
             registration: posing it with ``pose``/``trans`` and the template's joints, then multiplying by
             ``scale`` (about the origin), overlays the target.
         scale: global size of the target relative to the template (see ``adapted_vertices``).
+        registered_vertices, registered_joints: (n_template, 3), (B, 3) the registered template (adapted shape,
+            posed, scaled) and its joints, in the target's frame.
         k: number of eigenfunctions of the lazily computed bases and ``C``.
         info: diagnostics (hypothesis residuals, timings, landmark indices).
     ``basis_template`` / ``basis_target`` (:class:`o3dskin.basis.SpectralBasis` over all points) are computed on
@@ -219,6 +221,8 @@ class Correspondence:
     adapted_vertices: np.ndarray | None = None
     scale: float = 1.0
     k: int = 50
+    registered_vertices: np.ndarray | None = None
+    registered_joints: np.ndarray | None = None
     _template: Template | None = field(default=None, repr=False)
     _target: object = field(default=None, repr=False)
     _bases: dict = field(default_factory=dict, repr=False)
@@ -645,7 +649,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                       anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[1], solve_scale=True)
         info["registration_rms"] = rms
     poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
-    posed = reg.posed(Rw, trans)[0][:nv]
+    posed_all, _, G = reg.posed(Rw, trans)
+    posed = posed_all[:nv]
+    reg_joints = reg.scale * G[:, :3, 3]
     rest_shape = reg.rest_vertices().copy()
     q, tri, bary = closest_surface(posed, template.faces, P)
     d = np.linalg.norm(q - P, axis=1)
@@ -661,5 +667,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     info["t_total"] = time.perf_counter() - t0
     out = Correspondence(C=None, p2p=p2p_full, template_tri=tri, template_bary=bary, confidence=conf, pose=poses,
                          trans=trans, template_points=tpts, info=info, adapted_vertices=rest_shape, scale=scale,
+                         registered_vertices=posed.copy(), registered_joints=reg_joints,
                          k=int(k), _template=template, _target=shape)
     return out

@@ -164,10 +164,12 @@ def registered_joints(template, corr) -> np.ndarray:
     carried by each bone's posed transform."""
     from .skeleton_transfer import joint_regressor
 
+    if getattr(corr, "registered_joints", None) is not None:
+        return np.asarray(corr.registered_joints, dtype=np.float64)
     V = corr.adapted_vertices if corr.adapted_vertices is not None else template.vertices
-    rest = joint_regressor(template) @ V
-    _, A = forward_kinematics(template.parents, template.joints, corr.pose, corr.trans)
-    return float(getattr(corr, "scale", 1.0)) * (np.einsum("bij,bj->bi", A[:, :, :3], rest) + A[:, :, 3])
+    rest = joint_regressor(template) @ V  # the adapted body's own joints (the registration's skeleton)
+    G, _ = forward_kinematics(template.parents, rest, corr.pose, corr.trans)
+    return float(getattr(corr, "scale", 1.0)) * G[:, :3, 3]
 
 
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,

@@ -188,6 +188,12 @@ def _check_corr(corr, n: int, nT: int, nF: int, B: int) -> dict:
     if not np.isfinite(sc) or sc <= 0:
         raise WeightTransferError(f"corr.scale: expected a positive number, got {sc}")
     out["scale"] = sc
+    Y = _field(corr, "registered_vertices")
+    if Y is not None:
+        Y = np.asarray(Y, dtype=np.float64)
+        if Y.shape != (nT, 3) or not np.all(np.isfinite(Y)):
+            raise WeightTransferError(f"corr.registered_vertices: expected finite ({nT}, 3), got {Y.shape}")
+    out["registered"] = Y
     C = _field(corr, "C")
     if C is not None:
         C = np.asarray(C, dtype=np.float64)
@@ -648,7 +654,8 @@ def _refined(template, target, corr, c, W_T, F, opts, info, accept_distance, acc
         low = c["confidence"] < min_conf * float(np.median(c["confidence"]))
     if c["pose"] is not None:
         t0 = time.perf_counter()
-        Y = c["scale"] * np.asarray(template.pose(c["pose"], c["trans"]), dtype=np.float64)
+        Y = c["registered"] if c["registered"] is not None else \
+            c["scale"] * np.asarray(template.pose(c["pose"], c["trans"]), dtype=np.float64)
         al = None
         if align == "affine":
             al = AffineAlignment(Y, F, W_T, template.parents, scale=diag)
