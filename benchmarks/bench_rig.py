@@ -93,6 +93,9 @@ def run_case(template, case, shape, corr, weights, ref_tpl, ref_raw):
         dt = time.perf_counter() - t0
         e = np.linalg.norm(J - case.joints, axis=1)[sk] * 1000.0
         out[method] = dict(mean=float(e.mean()), max=float(e.max()), time=dt, J=J)
+    if getattr(corr, "registered_joints", None) is not None:  # what rig() uses by default
+        e = np.linalg.norm(np.asarray(corr.registered_joints) - case.joints, axis=1)[sk] * 1000.0
+        out["registration"] = dict(mean=float(e.mean()), max=float(e.max()))
     J = out["functional"]["J"]
     t0 = time.perf_counter()
     mk = surface_markers(template, shape.points, corr)
@@ -124,9 +127,10 @@ def transferred_weights(template, shape, corr):
 
 def table(results, maps) -> str:
     lines = ["| kind | map | joints functional mean / max (mm) | joints p2p mean / max (mm) | "
+             "joints registration (rig default) mean / max (mm) | "
              + " | ".join(f"rest {m} mean / p95 (mm)" for m in MODES) + " | twist "
              + " / ".join(MODES) + " (°) | seed set-up twist (°) | time / target (s) |",
-             "|---|---|---|---|" + "---|" * len(MODES) + "---|---|---|"]
+             "|---|---|---|---|---|" + "---|" * len(MODES) + "---|---|---|"]
     for kind in KINDS:
         for mp in maps:
             rs = [r for r in results if r["kind"] == kind and r["map"] == mp]
@@ -139,6 +143,11 @@ def table(results, maps) -> str:
             cells = [f"{kind} ({len(rs)})", mp,
                      f"{m(lambda x: x['functional']['mean']):.1f} / {m(lambda x: x['functional']['max']):.1f}",
                      f"{m(lambda x: x['p2p']['mean']):.1f} / {m(lambda x: x['p2p']['max']):.1f}"]
+            if all("registration" in r["res"] for r in rs):
+                cells.append(f"{m(lambda x: x['registration']['mean']):.1f} / "
+                             f"{m(lambda x: x['registration']['max']):.1f}")
+            else:
+                cells.append("–")
             for mode in MODES:
                 cells.append(f"{m(lambda x: x['modes'][mode]['mean']):.1f} / {m(lambda x: x['modes'][mode]['p95']):.1f}")
             cells.append(" / ".join(f"{m(lambda x: x['modes'][mo]['twist']):.1f}" for mo in MODES))
@@ -178,7 +187,10 @@ def overall(results, mp) -> str:
     return (f"{mp} map, all {len(rs)} targets: functional joints mean {jm:.1f} mm, max {jxm:.1f} mm (mean of the "
             f"per-target maxima; worst target {jx:.1f} mm); schedule rest points mean {np.mean([x['mean'] for x in s]):.1f}"
             f" mm, 95th pct {np.mean([x['p95'] for x in s]):.1f} mm; schedule has the least twist on {least}/{len(rs)}"
-            f" targets; median time {np.median([r['time'] for r in rs]):.2f} s")
+            f" targets; median time {np.median([r['time'] for r in rs]):.2f} s"
+            + (f"; registration joints (rig default) mean {np.mean([r['registration']['mean'] for r in rs]):.1f} mm,"
+               f" max {np.mean([r['registration']['max'] for r in rs]):.1f} mm (mean of the per-target maxima)"
+               if all("registration" in r for r in rs) else ""))
 
 
 # ------------------------------------------------------------------------------------------------ figure
