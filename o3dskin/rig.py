@@ -178,9 +178,11 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     ``template`` (default: the embedded MakeHuman body with the game_engine rig).
 
     Stages: clean -> correspondence -> weights (``method``) -> skeleton -> rest pose.
-    ``skeleton_method``: ``registration`` (default: the joints of the registered, body-adapted template — the
-    most robust today), ``functional`` (the seed's regressor carried through the functional map C) or ``p2p``
-    (the regressor through the point-to-point map). ``progress(stage_index, n_stages, name)`` is called between
+    ``skeleton_method``: ``registration`` (default: the registered, body-adapted template's own joints — no
+    spectral basis of the target needed; 18.2 mm mean joint error on the benchmark's 29 well-mapped targets),
+    ``functional`` (the seed's ring regressor carried through the functional map C: 14.6 mm there, but the
+    target's eigenbasis costs ~1.5-2 s on a 60k-point cloud, and its worst joints are worse on the demo) or
+    ``p2p`` (the regressor through the point-to-point map). ``progress(stage_index, n_stages, name)`` is called between
     stages.
     """
     from .correspondence import correspond
