@@ -380,7 +380,13 @@ def _geodesic_domain(shape, max_points: int, seed: int):
     from .geometry import _voxel_representatives, mesh_components, vertex_areas
 
     P = shape.points
-    if shape.is_mesh:
+    if shape.is_mesh and mesh_components(shape.faces, shape.n_points)[0] > 1:
+        # several parts (a jointed mannequin, clothes over a body): geodesics cannot cross between the parts of
+        # a mesh; on an even sample of its surface the point-cloud solver's neighbourhoods bridge the seams
+        from .basis import surface_samples
+
+        P = surface_samples(P, shape.faces, max_points, seed=seed)
+    elif shape.is_mesh:
         if shape.n_points <= max_points:
             return P, shape.faces, vertex_areas(P, shape.faces)
         import open3d as o3d

@@ -813,6 +813,27 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
     return normals
 
 
+def _outside_parts(W: np.ndarray, F: np.ndarray, lab: np.ndarray, big: np.ndarray, parts: np.ndarray) -> np.ndarray:
+    """The ``parts`` (component labels of faces' vertices) whose vertices lie mostly outside the surface made of
+    the ``big`` components (Open3D ray-casting occupancy; an open surface counts what its rays say)."""
+    import open3d as o3d
+
+    fl = lab[F[:, 0]]
+    Fb = F[big[fl]]
+    if len(Fb) == 0:
+        return np.zeros(0, np.int64)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(W.astype(np.float32)), o3d.core.Tensor(Fb.astype(np.uint32)))
+    cand = np.flatnonzero(np.isin(lab, parts) & (np.bincount(F.ravel(), minlength=len(W)) > 0))
+    if len(cand) == 0:
+        return np.zeros(0, np.int64)
+    occ = scene.compute_occupancy(o3d.core.Tensor(W[cand].astype(np.float32))).numpy() > 0.5
+    inside = np.bincount(lab[cand], weights=occ.astype(float), minlength=int(lab.max()) + 1)
+    count = np.bincount(lab[cand], minlength=int(lab.max()) + 1)
+    frac = inside[parts] / np.maximum(count[parts], 1)
+    return parts[frac < 0.5]
+
+
 def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol: float | None = None,
           scale: float | None = None, check_units: bool = True, island_ratio: float = 0.3,
           attach_ratio: float = 0.03, min_part: float = 0.01, nonfinite: str = "raise",
@@ -825,8 +846,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
     keep : ``'largest'`` keeps the main body. Connected components (meshes: face connectivity, sized by
         area; point clouds: radius graph, sized by point count) closer to each other than about
         ``attach_ratio`` x the bounding-box diagonal form one body (modular characters, clothes, a separate
-        head, holes in a scan). The largest body is kept, minus its parts smaller than ``min_part`` of it
-        (eyes, teeth, loose bits); other bodies are dropped as islands and reported — unless one is at least
+        head, holes in a scan). The largest body is kept, minus its parts smaller than ``min_part`` of it that
+        lie inside it (eyes, teeth; small parts outside — a mannequin's finger segments — are kept); other bodies are dropped as islands and reported — unless one is at least
         ``island_ratio`` as large, which raises ``GeometryError("... two separate bodies? ...")``.
         ``'all'`` keeps everything. Dropped points map to their nearest kept point in ``inverse_map``.
     min_points : fewer points (before or after cleaning) raise.
@@ -958,6 +979,14 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         keep_comp = in_main & (size > 0) & (size >= min_part * gsize[main_g])
         keep_comp[int(np.argmax(np.where(in_main, size, -1.0)))] = True
         small = in_main & (size > 0) & ~keep_comp
+        if was_mesh and small.any():
+            # a small part is dropped when it lies inside the body (eyes, teeth, a tongue), kept when it is
+            # outside (the fingers and hands of a jointed mannequin, buttons, a separate ear)
+            outside = _outside_parts(W, F, lab, keep_comp, np.flatnonzero(small))
+            keep_comp[outside] = True
+            small[outside] = False
+            if len(outside):
+                report["small_outer_parts_kept"] = int(len(outside))
         if small.any():
             report["small_parts_dropped"] = int(small.sum())
         if keep_comp.sum() > 1:

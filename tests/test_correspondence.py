@@ -111,3 +111,34 @@ def test_geodesic_rings_are_averages(tpl):
     np.testing.assert_allclose(np.asarray(R.sum(axis=1)).ravel(), 1.0, atol=1e-9)
     roles = {k[0] for k in td["ring_keys"]}
     assert roles == {0, 1, 2, 3, 4, 5}  # head, hands, feet, torso
+
+
+def test_jointed_mannequin_parts(tpl):
+    """A body whose fingers are separate small parts (as a jointed mannequin's) plus an 'eye' inside the head:
+    cleaning keeps the fingers (outside the body) and drops the eye (inside), and the map still lands
+    (geodesics run on a surface sample: the heat method on the mesh could not cross between its parts)."""
+    import open3d as o3d
+
+    from o3dskin.posing import bone_role
+
+    W = tpl.weights.tocsr()
+    dom = np.asarray(W.argmax(axis=1)).ravel()
+    hand = np.array([bone_role(tpl.skeleton.names[q]) == "finger" for q in dom])
+    F = tpl.faces
+    keep = hand[F].all(1) | (~hand[F]).all(1)  # drop the ring of faces at the base of each finger
+    head = tpl.joints[[q for q, n in enumerate(tpl.bone_names) if bone_role(n) == "head"][0]]
+    eye = o3d.geometry.TriangleMesh.create_sphere(radius=0.01, resolution=6)
+    EV = np.asarray(eye.vertices) + head + [0.0, 0.08, 0.0]
+    EF = np.asarray(eye.triangles) + tpl.n_vertices
+    sh = clean(as_shape(np.vstack([tpl.vertices, EV]), np.vstack([F[keep], EF])))
+    # the fingers of each hand come apart as a thumb and a group of four: four small parts outside the body
+    assert sh.report.get("small_outer_parts_kept", 0) >= 4, sh.report
+    assert sh.report.get("small_parts_dropped", 0) >= 1, sh.report     # the eye
+    kept = sh.index_map[sh.index_map < tpl.n_vertices]
+    assert hand[kept].sum() > 0.9 * hand.sum()
+    inside = sh.index_map < tpl.n_vertices
+    # (max_basis_points above the mesh size: the several-part mesh itself would otherwise carry the geodesics)
+    for mbp in (6000, 20000):
+        cor = correspond(tpl, sh, max_basis_points=mbp)
+        e = _err(cor, tpl.vertices[np.minimum(sh.index_map, tpl.n_vertices - 1)])[inside]
+        assert e.mean() < 0.02, f"max_basis_points {mbp}: mean {e.mean() * 100:.1f} cm"
