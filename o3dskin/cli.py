@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 RIG_OUTPUTS = (".npz", ".glb")
 ANIMATE_OUTPUTS = (".glb", ".npz", ".gif", ".mp4", ".png")
 RENDER_OUTPUTS = (".gif", ".mp4", ".png")
@@ -173,6 +175,11 @@ def cmd_rig(a) -> int:
         _input_file(a.landmarks, "landmarks file")
     tpl = _template(a.template, a.rig)
     shape = _load_target(target)
+    if a.scale is not None:
+        if not (np.isfinite(a.scale) and a.scale > 0):
+            raise CLIError(f"--scale {a.scale}: expected a positive number (0.001 for millimetres)")
+        shape = shape.copy()
+        shape.points = shape.points * float(a.scale)
     try:
         from .rig import rig as rig_fn
     except ImportError:
@@ -181,6 +188,12 @@ def cmd_rig(a) -> int:
     t0 = time.perf_counter()
     try:
         r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar)
+    except ValueError as e:
+        msg = _one_line(e)
+        if "pass scale=" in msg:  # the units check: say it the command line's way
+            msg = msg.replace("pass scale=", "pass --scale ").replace(" (or check_units=False)", "")
+            raise CLIError(f"{target.name}: {msg.split(': ', 1)[-1]}") from None
+        raise
     finally:
         bar.close()
     dt = time.perf_counter() - t0
@@ -337,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--landmarks", default=None, metavar="FILE", help="optional landmark correspondences")
     r.add_argument("--method", default="refined", choices=("p2p", "functional", "coordinate", "refined"),
                    help="weight-transfer method (default refined)")
+    r.add_argument("--scale", type=float, default=None,
+                   help="multiply the target's coordinates by this first: o3dskin works in metres (0.001 for a "
+                        "scan in millimetres, 0.01 for centimetres); the rig is written in metres")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", "-o", required=True, help="output rig: .npz or .glb")
     r.set_defaults(func=cmd_rig)

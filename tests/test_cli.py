@@ -127,6 +127,27 @@ def test_rig_failure_inside_rig_leaves_no_file(capsys, files, tmp_path, monkeypa
     assert_error(capsys, ["rig", files / "target.ply", "-o", out], "too few points", out)
 
 
+def test_rig_units(capsys, files, tmp_path, monkeypatch):
+    """A scan in millimetres: the error says to pass --scale; with it the target reaches rig() in metres."""
+    from o3dskin.geometry import load_geometry
+
+    src = load_geometry(files / "target.ply")
+    mm = tmp_path / "mm.npy"
+    np.save(mm, src.points * 1000.0)
+    out = tmp_path / "r.npz"
+    assert_error(capsys, ["rig", mm, "-o", out], "--scale 0.001", out)
+    seen = {}
+
+    def fake(target, template=None, **kw):
+        seen["height"] = float(np.ptp(np.asarray(target.points)[:, 1]))
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(o3dskin.rig, "rig", fake, raising=False)
+    assert_error(capsys, ["rig", mm, "--scale", "0.001", "-o", out], "stop here", out)
+    assert abs(seen["height"] - np.ptp(src.points[:, 1])) < 1e-9
+    assert_error(capsys, ["rig", mm, "--scale", "-1", "-o", out], "--scale", out)
+
+
 # ------------------------------------------------------------------------------------------------ animate
 @pytest.mark.parametrize("rig_name", ["rig.npz", "rig.glb"])
 def test_animate_npz(capsys, files, tmp_path, rig_name):
