@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
 import sys
 import time
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from o3dskin._io import atomic_output  # noqa: E402
 from o3dskin.correspondence import Correspondence, correspond  # noqa: E402
 
 # arrays a cached correspondence keeps (C is the point map's and is rebuilt lazily from the bases)
@@ -61,11 +61,6 @@ def auto_correspondence(template, shape, seed: int, cache: Path | None) -> Corre
     dt = time.perf_counter() - t0
     corr.info.setdefault("t_total", dt)
     if path is not None:
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        try:
+        with atomic_output(path) as tmp:
             np.savez(tmp, **{k: np.asarray(getattr(corr, k)) for k in CORR_FIELDS}, t_total=dt)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
     return corr

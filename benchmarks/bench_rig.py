@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
 import sys
 import time
 from pathlib import Path
@@ -42,6 +41,7 @@ sys.path.insert(0, str(REPO))
 
 from o3dskin.basis import default_cache_dir  # noqa: E402
 from _cases import auto_correspondence, gt_correspondence  # noqa: E402
+from o3dskin._io import atomic_output  # noqa: E402
 from o3dskin.fitting import core_joints, pose_from_joints  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
 from o3dskin.lbs import lbs  # noqa: E402
@@ -237,13 +237,8 @@ def make_figure(path: Path, template, seed: int, index: int = 3, kind: str = "re
     draw.text((6, head + size[1] + 4), f"{kind} target, style {style}, GT map; colours: dominant bone; errors: "
               "mean rest-point error vs the true rest pose in the template's rest directions", fill="black")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    try:
+    with atomic_output(path) as tmp:
         img.save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     print(f"wrote {path}")
 
 
@@ -424,13 +419,8 @@ the template's; centred) — what "rest pose" means differs, so this mixes the c
 Figure: `docs/figures/restpose_modes.png` (`python benchmarks/bench_rig.py --figure docs/figures/restpose_modes.png`).
 """
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(text)
     print(f"wrote {path}")
 
 

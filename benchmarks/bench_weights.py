@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from o3dskin.basis import compute_basis, default_cache_dir  # noqa: E402
 from _cases import auto_correspondence, gt_correspondence  # noqa: E402
+from o3dskin._io import atomic_output  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
 from o3dskin.posing import bone_role  # noqa: E402
 from o3dskin.synth import Generator  # noqa: E402
@@ -173,13 +173,8 @@ def make_figure(path: Path, template, seed: int, map_kind: str, cache: Path | No
               f"{kind} target ({sh.n_points} points, style {style}), {map_kind} map, k={k}; column titles: "
               "MSE x100 mean over bones; colours: weight 0 (dark) -> 1 (yellow)", fill="black")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    try:
+    with atomic_output(path) as tmp:
         W_img.save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     print(f"wrote {path}")
 
 
@@ -266,13 +261,8 @@ was on that date; the second table keeps only the targets where it succeeded, to
 {md}
 """
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(text)
     print(f"wrote {path}")
 
 

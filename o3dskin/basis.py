@@ -505,6 +505,16 @@ def _cache_key(P: np.ndarray, F: np.ndarray | None, k: int, options: dict) -> st
     return h.hexdigest()
 
 
+def template_basis(template: Any, k: int) -> SpectralBasis:
+    """A template's basis with ``k`` eigenfunctions: on disk (:func:`cached_basis`) and kept on
+    ``template._cache``, so the correspondence, weight and skeleton stages share one solve."""
+    key = ("basis", int(k))
+    if key not in template._cache:
+        F = template.faces if len(template.faces) else None
+        template._cache[key] = cached_basis(template.vertices, int(k), faces=F)
+    return template._cache[key]
+
+
 def cached_basis(shape: Any, k: int = 120, cache_dir: str | os.PathLike | None = None,
                  faces: Any = None, **options) -> SpectralBasis:
     """:func:`compute_basis` with an on-disk cache.

@@ -8,12 +8,11 @@ terminal.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 RIG_OUTPUTS = (".npz", ".glb")
 ANIMATE_OUTPUTS = (".glb", ".npz", ".gif", ".mp4", ".png")
@@ -176,7 +175,7 @@ def cmd_rig(a) -> int:
     tpl = _template(a.template, a.rig)
     shape = _load_target(target)
     if a.scale is not None:
-        if not (np.isfinite(a.scale) and a.scale > 0):
+        if not (math.isfinite(a.scale) and a.scale > 0):
             raise CLIError(f"--scale {a.scale}: expected a positive number (0.001 for millimetres)")
         shape = shape.copy()
         shape.points = shape.points * float(a.scale)

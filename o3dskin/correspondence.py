@@ -45,8 +45,6 @@ class HeatGeodesics:
             pp3d.PointCloudHeatSolver(points)
 
     def __call__(self, src: int) -> np.ndarray:
-        if self.is_mesh:
-            return self.solver.compute_distance(int(src))
         return self.solver.compute_distance(int(src))
 
 
@@ -230,7 +228,9 @@ class Correspondence:
     @property
     def basis_template(self):
         if "T" not in self._bases:
-            self._bases["T"] = _template_basis(self._template, self._k())
+            from .basis import template_basis
+
+            self._bases["T"] = template_basis(self._template, self._k())
         return self._bases["T"]
 
     @property
@@ -258,13 +258,6 @@ def closest_surface(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
     return closest_on_mesh(V, F, Q)
 
 
-def _template_basis(template: Template, k: int):
-    key = f"basis{k}"
-    if key not in template._cache:
-        from .basis import compute_basis
-
-        template._cache[key] = compute_basis(template.vertices, template.faces, k=k)
-    return template._cache[key]
 
 
 
@@ -314,14 +307,13 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
     torso = fields[0] / units[5]
     sets += [(5, lev, np.where(limbs, np.inf, torso)) for lev in _TORSO_LEVELS]
     for r, lev, f in sets:
-        if True:
-            idx = np.flatnonzero(np.abs(f - lev) < band)
-            if len(idx) < 4 or mass[idx].sum() <= 0:
-                continue
-            rows.append(np.full(len(idx), len(keys)))
-            cols.append(idx)
-            vals.append(mass[idx] / mass[idx].sum())
-            keys.append((r, round(float(lev), 3)))
+        idx = np.flatnonzero(np.abs(f - lev) < band)
+        if len(idx) < 4 or mass[idx].sum() <= 0:
+            continue
+        rows.append(np.full(len(idx), len(keys)))
+        cols.append(idx)
+        vals.append(mass[idx] / mass[idx].sum())
+        keys.append((r, round(float(lev), 3)))
     if not keys:
         return sp.csr_matrix((0, len(mass))), []
     R = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
@@ -342,7 +334,7 @@ SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (templ
 def _template_data(template: Template):
     key = "corr_v2"
     if key not in template._cache:
-        from .basis import cached_basis
+        from .basis import template_basis
         from .geometry import vertex_areas
 
         V, F = template.vertices, template.faces
@@ -359,7 +351,7 @@ def _template_data(template: Template):
         rootA = float(np.sqrt(mass.sum()))
         rings, keys = geodesic_rings(fields, mass, rootA)
         lengths = _limb_lengths(fields[:, tip_idx]) / rootA
-        basis = cached_basis(V, faces=F, k=SHAPE_K + 1)
+        basis = template_basis(template, SHAPE_K + 1)
         template._cache[key] = dict(tips=tip_idx, fields=fields, rootA=rootA, areas=tip_areas(fields, mass),
                                     lengths=lengths,
                                     rings=rings, ring_keys={kk: i for i, kk in enumerate(keys)},
@@ -367,10 +359,6 @@ def _template_data(template: Template):
     return template._cache[key]
 
 
-def _joint_regressor(template: Template):
-    from .skeleton_transfer import joint_regressor
-
-    return joint_regressor(template)
 
 
 def _geodesic_domain(shape, max_points: int, seed: int):
@@ -535,9 +523,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     skel = template.skeleton
     j0 = template.joints[0]
     K = SHAPE_K
+    from .skeleton_transfer import joint_regressor
+
     reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
-                          joint_regressor=_joint_regressor(template))
+                          joint_regressor=joint_regressor(template))
     def fit(ids, tgt):
         """Similarity, then LBS pose + scale on fixed pairs; returns (Rw, trans, scale, pair distances)."""
         s0, R, t = _similarity(reg.V[ids], tgt)
@@ -600,9 +590,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     # ---- 3. surface registration of the best few; the best surface fit wins
     # a quick surface registration of every labelling (few points, few steps) ranks them; the best few get
     # the full one
-    screen = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=800, seed=seed + 2,
-                             shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1],
-                             virtual=td["rings"], joint_regressor=_joint_regressor(template))
+    screen = reg.resampled(800, seed + 2)
     for c in cands:
         screen.c[:] = 0.0
         screen.scale = c["scale"]
@@ -639,9 +627,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             progress(len(hyps) + j + 1, len(hyps) + n_registrations)
     res, c, Rw, trans, shape_c, scale = best
     if refine and _REFINE_POINTS != _REG_POINTS:  # the final steps on a denser sample
-        reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REFINE_POINTS,
-                              seed=seed + 3, shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1],
-                              virtual=td["rings"], joint_regressor=_joint_regressor(template))
+        reg = reg.resampled(_REFINE_POINTS, seed + 3)
     reg.c[:] = shape_c
     reg.scale = scale
 

@@ -170,15 +170,10 @@ class LBSRegistration:
                 shape_basis = np.vstack([shape_basis, Rg @ shape_basis])
         self.skel = skeleton
         self.S = (self.W @ descendant_matrix(skeleton.parents)).tocsr()  # (n, B) subtree weights
-        rng = np.random.default_rng(seed)
-        T = np.asarray(target, float)
-        self.target_all = T
-        sel = rng.choice(len(T), min(max_points, len(T)), replace=False) if len(T) > max_points else np.arange(len(T))
-        self.T = T[sel]
-        self.Tn = np.asarray(target_normals, float)[sel]
-        self.tree_T = cKDTree(self.T)
-        self.tsel = rng.choice(self.ns, min(max_points, self.ns), replace=False) if self.ns > max_points \
-            else np.arange(self.ns)
+        self.target_all = np.asarray(target, float)
+        self.target_normals_all = np.asarray(target_normals, float)
+        self._sample(max_points, seed)
+        self._vf = None  # vertex x face incidence, for normals (built on first use)
         self.Phi = shape_basis
         self.evals = shape_evals
         # joints that follow the rest-shape displacement (J = J0 + R Phi c): limbs change length, not only girth
@@ -193,6 +188,27 @@ class LBSRegistration:
         # global scale about the origin, applied after posing: bodies differ in size far beyond what a
         # low-frequency shape displacement should absorb (posed point = scale * LBS(rest; pose, trans))
         self.scale = 1.0
+
+    def _sample(self, max_points: int, seed: int) -> None:
+        """The target points (and template vertices) the closest-point pairs are drawn from."""
+        rng = np.random.default_rng(seed)
+        T = self.target_all
+        sel = rng.choice(len(T), min(max_points, len(T)), replace=False) if len(T) > max_points else np.arange(len(T))
+        self.T = T[sel]
+        self.Tn = self.target_normals_all[sel]
+        self.tree_T = cKDTree(self.T)
+        self.tsel = rng.choice(self.ns, min(max_points, self.ns), replace=False) if self.ns > max_points \
+            else np.arange(self.ns)
+
+    def resampled(self, max_points: int, seed: int) -> "LBSRegistration":
+        """The same registration (template, weights, bases, current shape and scale) drawing its closest-point
+        pairs from a new sample of ``max_points``: cheaper than building another one."""
+        import copy
+
+        other = copy.copy(self)
+        other.c = None if self.c is None else self.c.copy()
+        other._sample(max_points, seed)
+        return other
 
     def rest_vertices(self) -> np.ndarray:
         """The (possibly shape-adapted) rest surface vertices."""
@@ -233,7 +249,7 @@ class LBSRegistration:
 
     def vertex_normals(self, P: np.ndarray, F: np.ndarray) -> np.ndarray:
         """Area-weighted vertex normals of the posed surface (``F`` must be this registration's faces)."""
-        if getattr(self, "_vf", None) is None:
+        if self._vf is None:
             nF = len(self.F)
             self._vf = sp.csr_matrix((np.ones(3 * nF), (self.F.T.ravel(), np.tile(np.arange(nF), 3))),
                                      shape=(len(self.V), nF))
@@ -307,8 +323,7 @@ class LBSRegistration:
             if self.JPhi is not None:
                 # ... and the joints': translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a
                 Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                Bn = len(Rw)
-                u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * Bn)).reshape(-1, Bn, 3)  # (m, B, 3)
+                u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3)  # (m, B, 3)
                 Jc = Jc + np.matmul(np.transpose(u * Sd[:, :, None], (0, 2, 1)), self.JPhi)  # (m, 3, k)
             cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
         if solve_scale:

@@ -403,13 +403,9 @@ def _template_eigenbasis(template: Template, k: int, corr=None):
             raise SkeletonTransferError(f"correspondence basis_template: {bT.n_points} points, the template has "
                                         f"{template.n_vertices} vertices")
         return bT
-    key = ("skeleton_eigenbasis", int(k))
-    if key not in template._cache:
-        from .basis import cached_basis
+    from .basis import template_basis
 
-        F = template.faces if len(template.faces) else None
-        template._cache[key] = cached_basis(template.vertices, k, faces=F)
-    return template._cache[key]
+    return template_basis(template, k)
 
 
 def _function_space(template: Template, k: int, basis: str, threshold: float, corr=None,

@@ -245,15 +245,6 @@ def _template_tree(template) -> cKDTree:
     return tree
 
 
-def _template_basis(template, k: int):
-    key = ("weights", "basis", int(k))
-    b = template._cache.get(key)
-    if b is None:
-        from .basis import compute_basis
-
-        b = template._cache[key] = compute_basis(template.vertices, template.faces if len(template.faces) else None,
-                                                 k=int(k))
-    return b
 
 
 def _corr_bases(corr, nT: int, n: int):
@@ -288,7 +279,9 @@ def _bases(template, target, corr, c: dict, opts: dict, info: dict):
             return got
     k = int(opts.get("k") or (max(c["C"].shape) if c["C"] is not None else DEFAULT_K))
     if bT is None:
-        bT = _template_basis(template, k)
+        from .basis import template_basis
+
+        bT = template_basis(template, k)
         info["basis_template"] = "computed"
     if bS is None:
         from .basis import compute_basis

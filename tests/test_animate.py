@@ -16,11 +16,6 @@ CLIP = DATA_DIR / "cmu_02_01_walk.bvh"
 
 
 @pytest.fixture(scope="module")
-def tpl():
-    return load_template()
-
-
-@pytest.fixture(scope="module")
 def walk(tpl):
     return retarget_bvh(CLIP, tpl.skeleton).subset(slice(1, 41))
 

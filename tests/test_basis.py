@@ -1,7 +1,6 @@
 """Spectral bases, cache, descriptors and extremities."""
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np

@@ -4,13 +4,8 @@ import pytest
 import scipy.sparse as sp
 
 from o3dskin.lbs import Poser, inverse_lbs, lbs, prune_weights
-from o3dskin.skeleton import (Skeleton, axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle)
-from o3dskin.template import RIG_NAMES, MakeHumanModel, Template, load_template
-
-
-@pytest.fixture(scope="module")
-def tpl():
-    return load_template()
+from o3dskin.skeleton import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
+from o3dskin.template import MakeHumanModel, Template, load_template
 
 
 def test_embedded_template_layout(tpl):

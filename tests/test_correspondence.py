@@ -7,12 +7,6 @@ from o3dskin.correspondence import correspond, orientation_score
 from o3dskin.geometry import as_shape, clean, vertex_normals
 from o3dskin.posing import PoseSampler
 from o3dskin.synth import Generator
-from o3dskin.template import load_template
-
-
-@pytest.fixture(scope="module")
-def tpl():
-    return load_template()
 
 
 def _err(cor, truth):

@@ -7,22 +7,8 @@ from o3dskin.restpose import (MODES, Markers, RestPoseError, fk_residuals, recov
                               rest_joints_from_pose, rest_skeleton, twist_angles, unpose)
 from o3dskin.skeleton import axis_angle_to_matrix, forward_kinematics
 from o3dskin.skeleton_transfer import skinned_bones, surface_markers, transfer_skeleton
-from o3dskin.synth import Generator
-from o3dskin.template import load_template
 
 from _gt import gt_corr
-
-
-@pytest.fixture(scope="module")
-def tpl():
-    return load_template()
-
-
-@pytest.fixture(scope="module")
-def gen():
-    return Generator(0)
-
-
 
 
 def _fd(res, x, eps=1e-6):

@@ -6,22 +6,8 @@ from o3dskin.correspondence import Correspondence
 from o3dskin.skeleton import forward_kinematics
 from o3dskin.skeleton_transfer import (SkeletonTransferError, coverage, inside_target, joint_regressor,
                                        skinned_bones, surface_markers, transfer_skeleton)
-from o3dskin.synth import Generator
-from o3dskin.template import load_template
 
 from _gt import gt_corr
-
-
-@pytest.fixture(scope="module")
-def tpl():
-    return load_template()
-
-
-@pytest.fixture(scope="module")
-def gen():
-    return Generator(0)
-
-
 
 
 def test_regressor_reproduces_template_and_is_cached(tpl):

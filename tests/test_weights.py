@@ -10,8 +10,6 @@ import scipy.sparse as sp
 from o3dskin.basis import compute_basis
 from o3dskin.correspondence import Correspondence
 from o3dskin.geometry import Shape, as_shape, clean
-from o3dskin.synth import Generator
-from o3dskin.template import load_template
 
 from _gt import gt_corr as _gt_corr
 from o3dskin.weights import METHODS, WeightTransferError, inpaint_weights, transfer_weights, weight_errors
@@ -20,19 +18,8 @@ K = 30  # eigenfunctions: enough for the tests, fast
 
 
 @pytest.fixture(scope="module")
-def tpl():
-    return load_template()
-
-
-@pytest.fixture(scope="module")
-def gen():
-    return Generator(0)
-
-
-@pytest.fixture(scope="module")
 def basis_T(tpl):
     return compute_basis(tpl.vertices, tpl.faces, k=K)
-
 
 
 def gt_corr(case, shape, template) -> Correspondence:
