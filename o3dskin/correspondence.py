@@ -421,6 +421,14 @@ def _trimmed_centroids(R: sp.csr_matrix, X: np.ndarray, factor: float = 2.0) -> 
     return out
 
 
+def _pose_energy(skel, Rw: np.ndarray) -> float:
+    """Sum over the non-root bones of their squared relative rotation angle (rad^2)."""
+    from .fitting import relative_from_world
+    from .skeleton import matrix_to_axis_angle
+
+    return float(np.sum(matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:] ** 2))
+
+
 def _arm_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
     """World rotations with the ``side`` (+1 left, -1 right) upper arm turned (smallest rotation, the whole
     arm with it) to hang along the pelvis' down direction."""
@@ -528,6 +536,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
                           joint_regressor=joint_regressor(template))
+
     def fit(ids, tgt):
         """Similarity, then LBS pose + scale on fixed pairs; returns (Rw, trans, scale, pair distances)."""
         s0, R, t = _similarity(reg.V[ids], tgt)
@@ -585,7 +594,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         seen.add(key)
         cands.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=pair_d))
         if progress:
-            progress(h + 1, len(hyps) + n_registrations)
+            progress(h + 1, len(hyps) + max(1, n_registrations))
     info["t_pairs"] = time.perf_counter() - t0
     # ---- 3. surface registration of the best few; the best surface fit wins
     # a quick surface registration of every labelling (few points, few steps) ranks them; the best few get
@@ -598,8 +607,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         for max_d, cmin in ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4)):
             Rw, trans, _ = screen.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
                                        anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
-        rel = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:]
-        c["energy"] = float(np.sum(rel ** 2))
+        c["energy"] = _pose_energy(skel, Rw)
         # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too)
         c["screen"] = screen.residual(Rw, trans) + _ENERGY_WEIGHT * c["energy"]
         info[f"hypothesis_{c['h']}_screen"] = c["screen"]
@@ -620,18 +628,16 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                     anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
         res = reg.residual(Rw, trans)
         info[f"hypothesis_{c['h']}_residual"] = res
-        res += _ENERGY_WEIGHT * float(np.sum(matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:] ** 2))
+        res += _ENERGY_WEIGHT * _pose_energy(skel, Rw)
         if best is None or res < best[0]:
             best = (res, c, Rw, trans, reg.c.copy(), reg.scale)
         if progress:
-            progress(len(hyps) + j + 1, len(hyps) + n_registrations)
+            progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best
     if refine and _REFINE_POINTS != _REG_POINTS:  # the final steps on a denser sample
         reg = reg.resampled(_REFINE_POINTS, seed + 3)
     reg.c[:] = shape_c
     reg.scale = scale
-
-
     tip_full = cKDTree(P).query(Ps[tipS[c["perm"]]])[1]
     info.update(hypothesis=c["h"], tips_target=tip_full.tolist(), t_map=time.perf_counter() - t0)
     # ---- 4. refinement and embedding

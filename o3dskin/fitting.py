@@ -299,7 +299,7 @@ class LBSRegistration:
             Pn = self.vertex_normals(P, self.F)
             vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min)
             rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
-            if anchors is not None and len(anchors[0]) and len(vi):
+            if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
                 av, at, an, aw = fixed(np.asarray(anchors[0]), np.asarray(anchors[1], float), anchor_scale)
                 aw = aw * (anchor_weight * rw.sum() / max(aw.sum(), 1e-12))
                 vi, tp, nn, rw = (np.concatenate([vi, av]), np.vstack([tp, at]), np.vstack([nn, an]),
