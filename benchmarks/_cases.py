@@ -64,3 +64,12 @@ def auto_correspondence(template, shape, seed: int, cache: Path | None) -> Corre
         with atomic_output(path) as tmp:
             np.savez(tmp, **{k: np.asarray(getattr(corr, k)) for k in CORR_FIELDS}, t_total=dt)
     return corr
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write a benchmark document atomically (its folder made if needed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(text)
+    print(f"wrote {path}")

@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from o3dskin.basis import default_cache_dir  # noqa: E402
-from _cases import auto_correspondence, gt_correspondence  # noqa: E402
+from _cases import auto_correspondence, gt_correspondence, write_text  # noqa: E402
 from o3dskin._io import atomic_output  # noqa: E402
 from o3dskin.fitting import core_joints, pose_from_joints  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
@@ -418,10 +418,7 @@ the template's; centred) — what "rest pose" means differs, so this mixes the c
 
 Figure: `docs/figures/restpose_modes.png` (`python benchmarks/bench_rig.py --figure docs/figures/restpose_modes.png`).
 """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as tmp:
-        Path(tmp).write_text(text)
-    print(f"wrote {path}")
+    write_text(path, text)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from o3dskin.basis import compute_basis, default_cache_dir  # noqa: E402
-from _cases import auto_correspondence, gt_correspondence  # noqa: E402
+from _cases import auto_correspondence, gt_correspondence, write_text  # noqa: E402
 from o3dskin._io import atomic_output  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
 from o3dskin.posing import bone_role  # noqa: E402
@@ -260,10 +260,7 @@ was on that date; the second table keeps only the targets where it succeeded, to
 
 {md}
 """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as tmp:
-        Path(tmp).write_text(text)
-    print(f"wrote {path}")
+    write_text(path, text)
 
 
 if __name__ == "__main__":
