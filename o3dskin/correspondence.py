@@ -30,10 +30,6 @@ from .template import Template
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
 
 
-
-
-
-
 class HeatGeodesics:
     """Geodesic distances from sources by the heat method (precomputed once per shape)."""
 
@@ -46,6 +42,46 @@ class HeatGeodesics:
 
     def __call__(self, src: int) -> np.ndarray:
         return self.solver.compute_distance(int(src))
+
+
+class SheetGeodesics:
+    """Geodesic distances on a point cloud as shortest paths in its k-nearest-neighbour graph, without the edges
+    that join two sheets of surface.
+
+    Where a hand rests on a thigh the two surfaces are a few millimetres apart: every neighbourhood-based
+    operator (the point-cloud Laplacian of the heat method included) joins them, the hand stops being an
+    extremity and the distances shortcut through it.  An edge between two points of *different* sheets either
+    joins normals that disagree (palm facing thigh) or leaves the tangent plane (the back of the hand above the
+    thigh), so keeping only edges with ``n_i . n_j > min_cos`` and ``|n . e| / |e| < max_offset`` at both ends
+    separates them.  Shortest paths in that graph are within a few percent of the heat method's distances.
+    ``keep``: the points of the graph's largest connected component (the others get no distances).
+    """
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, k: int = 12, min_cos: float = -0.2,
+                 max_offset: float = 0.8):
+        from scipy.sparse.csgraph import connected_components
+
+        P = np.asarray(points, float)
+        N = np.asarray(normals, float)
+        k = int(min(k, len(P) - 1))
+        d, nb = cKDTree(P).query(P, k=k + 1)
+        i = np.repeat(np.arange(len(P)), k)
+        j = nb[:, 1:].ravel()
+        w = d[:, 1:].ravel()
+        e = (P[j] - P[i]) / np.maximum(w, 1e-12)[:, None]
+        ok = ((np.einsum("ij,ij->i", N[i], N[j]) > min_cos) & (np.abs(np.einsum("ij,ij->i", e, N[i])) < max_offset)
+              & (np.abs(np.einsum("ij,ij->i", e, N[j])) < max_offset) & (w > 0))
+        G = sp.csr_matrix((w[ok], (i[ok], j[ok])), shape=(len(P), len(P)))
+        G = G.maximum(G.T).tocsr()
+        _, lab = connected_components(G, directed=False)
+        self.keep = np.flatnonzero(lab == np.argmax(np.bincount(lab)))
+        self.graph = G[self.keep][:, self.keep].tocsr()
+
+    def __call__(self, src: int) -> np.ndarray:
+        """Distances from ``src`` (an index into ``keep``) to every kept point."""
+        from scipy.sparse.csgraph import dijkstra
+
+        return dijkstra(self.graph, directed=False, indices=int(src))
 
 
 def geodesic_tips(geo: HeatGeodesics, n_points: int, n_tips: int = 5, seed: int = 0):
@@ -101,31 +137,41 @@ def template_tips(template: Template) -> dict[str, int]:
     return {r: out[r] for r in TIP_ROLES}
 
 
-def tip_areas(fields: np.ndarray, mass: np.ndarray, radius: float = 0.15) -> np.ndarray:
-    """Share of the surface within geodesic ``radius * sqrt(area)`` of each tip (the head is the big blob)."""
+_PROFILE_RADII = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
+
+
+def tip_areas(fields: np.ndarray, mass: np.ndarray, radii=_PROFILE_RADII) -> np.ndarray:
+    """Area profile of each tip: the share of the surface within geodesic ``r * sqrt(area)`` of it, for each
+    ``r`` in ``radii`` -> (n_tips, len(radii)). The head is the big round blob at every radius; a hand fused with
+    a thigh looks like a hand close to it and gains area fast farther out."""
     A = mass.sum()
-    return np.array([mass[f < radius * np.sqrt(A)].sum() / A for f in fields])
+    return np.array([[mass[f < r * np.sqrt(A)].sum() / A for r in radii] for f in fields])
 
 
+def _profile_cost(aS: np.ndarray, aT: np.ndarray) -> np.ndarray:
+    """Mismatch of area profiles (..., R) vs (R,): mean log-ratio over the radii, an excess counted half (touching
+    limbs only add area: a true tip can have too much, hardly too little); each radius' term at most 1 (a tip
+    on the rim of a scan's hole has almost nothing near it)."""
+    c = np.clip(np.log(np.maximum(aS, 1e-9) / np.maximum(aT, 1e-9)), -1.0, 1.0)
+    return np.mean(np.maximum(-c, 0.0) + 0.5 * np.maximum(c, 0.0), axis=-1)
 
 
-
-
-
-
+_LAB_Q, _LAB_NEG, _LAB_BLOB = 0.75, 0.5, 2.0
 
 
 def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> list[np.ndarray]:
     """Labellings of target tip candidates (>= 5) to the template's 5 tip roles, best first, each followed by its
     left/right mirror: the cheapest ``n_keep`` distinct 5-subsets x permutations (robust L1 of log-ratios of the
-    geodesic distance matrices, plus a blob-size term: the head is the big one)."""
+    geodesic distance matrices, plus an area-profile term: the head is the big blob; ``aT``, ``aS``: the
+    template's and the candidates' :func:`tip_areas`)."""
     m = len(DS)
     iu = np.triu_indices(5, 1)
     lt = np.log(np.maximum(DT[iu], 1e-9))
     perms = np.array([p for subset in itertools.combinations(range(m), 5) for p in itertools.permutations(subset)])
     dS = np.log(np.maximum(DS[perms[:, iu[0]], perms[:, iu[1]]], 1e-9)) - lt  # (P, 10)
-    dev = np.abs(dS - np.median(dS, axis=1, keepdims=True))
-    blob = 2.0 * np.abs(np.log(aS[perms] / aT))  # (P, 5)
+    x = dS - np.quantile(dS, _LAB_Q, axis=1, keepdims=True)
+    dev = np.where(x > 0, x, -_LAB_NEG * x)
+    blob = _LAB_BLOB * _profile_cost(aS[perms], aT)  # (P, 5)
     full = dev.sum(1) + blob.sum(1)
     # the same with one tip allowed to be wrong (a hand fused with a thigh is no extremity: its candidate is
     # some other point): its 4 distances and its blob term left out, whichever tip that is
@@ -159,6 +205,22 @@ def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> li
                 v[[3, 4]] = v[[4, 3]]
                 out.append(v)
     return out
+
+
+def core_labellings(DT, DS, rootT: float, rootS: float, aT, aS) -> list[np.ndarray]:
+    """Head and feet only, for bodies whose hands are no extremities (resting on the thighs, on the hips): the
+    (head, foot, foot) triple of candidates whose geodesic distances (in units of sqrt(area), a shortcut only
+    shortens them: counted half) and area profiles best match the template's, and the same with the feet
+    swapped. Hands are -1. Head and feet are the tips that touching limbs hardly spoil."""
+    m = len(DS)
+    roles = [0, 3, 4]
+    trip = np.array(list(itertools.permutations(range(m), 3)))
+    ref = np.log(np.array([DT[0, 3], DT[0, 4], DT[3, 4]]) / rootT)
+    x = np.log(np.maximum(np.stack([DS[trip[:, 0], trip[:, 1]], DS[trip[:, 0], trip[:, 2]],
+                                    DS[trip[:, 1], trip[:, 2]]], 1), 1e-9) / rootS) - ref
+    cost = np.where(x > 0, x, -_LAB_NEG * x).sum(1) + _LAB_BLOB * _profile_cost(aS[trip], aT[roles]).sum(1)
+    h, f1, f2 = trip[int(np.argmin(cost))]
+    return [np.array([h, -1, -1, f1, f2]), np.array([h, -1, -1, f2, f1])]
 
 
 def orientation_score(P: np.ndarray, N: np.ndarray, p2p: np.ndarray, V: np.ndarray, NV: np.ndarray,
@@ -363,8 +425,8 @@ def _template_data(template: Template):
 
 def _geodesic_domain(shape, max_points: int, seed: int):
     """Where the target's geodesics are computed: the mesh itself, a quadric decimation of it (a mesh keeps
-    limbs that touch apart, a point cloud would bridge them), or a farthest-point sample of a point cloud.
-    Returns (points, faces or None, mass)."""
+    limbs that touch apart), or an even sample of a point cloud whose neighbourhood graph is cut between
+    sheets (:class:`SheetGeodesics`). Returns (points, faces or None, mass, geodesic solver)."""
     from .geometry import _voxel_representatives, mesh_components, vertex_areas
 
     P = shape.points
@@ -374,9 +436,10 @@ def _geodesic_domain(shape, max_points: int, seed: int):
         from .basis import surface_samples
 
         P = surface_samples(P, shape.faces, max_points, seed=seed)
+        return _sample_domain(P, None)
     elif shape.is_mesh:
         if shape.n_points <= max_points:
-            return P, shape.faces, vertex_areas(P, shape.faces)
+            return P, shape.faces, vertex_areas(P, shape.faces), HeatGeodesics(P, shape.faces)
         import open3d as o3d
 
         from .basis import _compact_mesh
@@ -388,16 +451,30 @@ def _geodesic_domain(shape, max_points: int, seed: int):
         if len(F2) and len(V2) > 100 and mesh_components(F2, len(V2))[0] == 1:
             a = vertex_areas(V2, F2)
             if np.all(np.isfinite(a)) and a.sum() > 0:
-                return V2, F2, a
+                return V2, F2, a, HeatGeodesics(V2, F2)
     # an even sample (one point per voxel) is enough for geodesics, and ~linear in n
     idx = _voxel_representatives(P, max_points) if len(P) > max_points else np.arange(len(P))
-    Ps = P[idx]
+    return _sample_domain(P[idx], None if shape.normals is None else shape.normals[idx])
+
+
+def _sample_domain(Ps: np.ndarray, normals: np.ndarray | None):
+    """A point sample as geodesic domain: sheet-cut graph distances when normals are known (raw clouds),
+    the heat method otherwise; each point's area share from its neighbours."""
+    geo = None
+    if normals is not None:
+        geo = SheetGeodesics(Ps, normals)
+        if len(geo.keep) >= 0.5 * len(Ps):
+            Ps = Ps[geo.keep]
+        else:  # normals too noisy to trust the cut graph
+            geo = None
+    if geo is None:
+        geo = HeatGeodesics(Ps, None)
     # each point's share of the surface area from its k-nearest-neighbour disc (ring centroids are area-weighted
     # and the head's rings are measured in sqrt(area); the limbs' in their own geodesic lengths)
     # (within ~7% of robust-laplacian's lumped mass in total on the generated clouds, at a tenth of the cost)
     k = 6
     d, _ = cKDTree(Ps).query(Ps, k=k + 1)
-    return Ps, None, np.pi * d[:, -1] ** 2 / k
+    return Ps, None, np.pi * d[:, -1] ** 2 / k, geo
 
 
 def _trimmed_centroids(R: sp.csr_matrix, X: np.ndarray, factor: float = 2.0) -> np.ndarray:
@@ -517,13 +594,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     td = _template_data(template)
     info: dict = {}
     # ---- 1. geodesic extremities and their labellings
-    Ps, Fs, ms = _geodesic_domain(shape, max_basis_points, seed)
-    geoS = HeatGeodesics(Ps, Fs)
+    Ps, Fs, ms, geoS = _geodesic_domain(shape, max_basis_points, seed)
     tipS, fieldsS = geodesic_tips(geoS, len(Ps), 6, seed=seed)
     aS = tip_areas(fieldsS, ms)
     rootAS = float(np.sqrt(ms.sum()))
     hyps = label_hypotheses(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["areas"], aS, n_keep=n_hypotheses,
                             sides=True)
+    hyps += core_labellings(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["rootA"], rootAS, td["areas"], aS)
     info["t_geodesics"] = time.perf_counter() - t0
     # ---- 2. ring pairs and a pose fit per labelling
     V = template.vertices
@@ -551,6 +628,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
     cands, seen = [], set()
     for h, perm in enumerate(hyps):
+        core = perm[1] < 0  # head and feet only: both arms start hanging down
+        perm = np.where(perm < 0, perm[0], perm)
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
                                     ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]))
         both = [(i, td["ring_keys"][kk]) for i, kk in enumerate(keysS) if kk in td["ring_keys"]]
@@ -563,11 +642,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
             roles = np.concatenate([roles, np.full(rep * len(lm), -1)])
             tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
-        Rw, trans, scale, dist = fit(ids, tgt)
         dropped = []
+        if core:
+            keep = ~np.isin(roles, (1, 2, 5))
+            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
+            dropped = ["hand_l", "hand_r"]
+        Rw, trans, scale, dist = fit(ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under): its
         # rings cannot fit; drop that limb (and the torso rings, whose limb mask it spoils) and fit again
-        for _ in range(2):
+        for _ in range(0 if core else 2):
             med = np.array([np.median(dist[roles == r]) if np.any(roles == r) else 0.0 for r in range(6)])
             present = [r for r in range(1, 5) if np.any(roles == r)]
             worst = max(present, key=lambda r: med[r])
@@ -628,7 +711,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                     anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
         res = reg.residual(Rw, trans)
         info[f"hypothesis_{c['h']}_residual"] = res
-        res += _ENERGY_WEIGHT * _pose_energy(skel, Rw)
+        # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
+        # freedom a body facing backwards can be bent and reshaped onto a surface, the quick fit tells it better
+        res += _ENERGY_WEIGHT * _pose_energy(skel, Rw) + c["screen"]
         if best is None or res < best[0]:
             best = (res, c, Rw, trans, reg.c.copy(), reg.scale)
         if progress:

@@ -3,7 +3,7 @@ issue's figure (1 cm on every kind) is tracked by benchmarks/bench_correspondenc
 import numpy as np
 import pytest
 
-from o3dskin.correspondence import correspond, orientation_score
+from o3dskin.correspondence import SheetGeodesics, correspond, orientation_score
 from o3dskin.geometry import as_shape, clean, vertex_normals
 from o3dskin.posing import PoseSampler
 from o3dskin.synth import Generator
@@ -53,6 +53,33 @@ def test_point_cloud_of_a_known_case(tpl):
     cor = correspond(tpl, sh)
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.06, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_sheet_geodesics_cut_touching_sheets():
+    # a palm 8 mm above a thigh: two sheets facing each other, closer than the sampling step
+    g = np.stack(np.meshgrid(np.linspace(0, 0.3, 16), np.linspace(0, 0.3, 16)), -1).reshape(-1, 2)
+    lower = np.c_[g, np.zeros(len(g))]
+    upper = np.c_[g + 0.01, np.full(len(g), 0.008)]
+    P = np.vstack([lower, upper])
+    N = np.vstack([np.tile([0, 0, 1.0], (len(g), 1)), np.tile([0, 0, -1.0], (len(g), 1))])
+    geo = SheetGeodesics(P, N)
+    assert len(geo.keep) == len(g)  # one sheet kept, never both joined
+    d = geo(0)
+    eu = np.linalg.norm(P[geo.keep] - P[geo.keep][0], axis=1)
+    far = eu > 0.1
+    assert np.all(np.isfinite(d)) and np.all(d[far] / eu[far] < 1.1) and np.all(d >= eu - 1e-12)
+
+
+def test_self_contact_cloud(tpl):
+    # hands resting on the thighs: the scan joins them; the hands are no extremities of its neighbourhoods
+    c = Generator(0).case(4, kind="cloud", style="contact", n_points=20000)
+    sh = clean(as_shape(c.points, None))
+    cor = correspond(tpl, sh, seed=4)
+    e = _err(cor, c.template_points[sh.index_map])
+    gt = c.template_points[sh.index_map]
+    flipped = np.mean(_err(cor, gt * [-1.0, 1.0, 1.0]) < e)
+    # measured 1.2 cm (67 cm before: the labellings all took a bogus tip for the head)
+    assert e.mean() < 0.05 and flipped < 0.2, f"mean {e.mean() * 100:.1f} cm, flipped {flipped:.2f}"
 
 
 def test_orientation_score_tells_a_mirror_map(tpl):
