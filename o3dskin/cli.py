@@ -186,7 +186,8 @@ def cmd_rig(a) -> int:
     bar = _progress("rig")
     t0 = time.perf_counter()
     try:
-        r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar)
+        r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar,
+                   skeleton_method=a.skeleton)
     except ValueError as e:
         msg = _one_line(e)
         if "pass scale=" in msg:  # the units check: say it the command line's way
@@ -349,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--landmarks", default=None, metavar="FILE", help="optional landmark correspondences")
     r.add_argument("--method", default="refined", choices=("p2p", "functional", "coordinate", "refined"),
                    help="weight-transfer method (default refined)")
+    r.add_argument("--skeleton", default="functional", choices=("functional", "p2p", "registration"),
+                   help="skeleton-transfer method (default functional: the ring regressor through the functional "
+                        "map; registration: the registered template's joints, ~0.4 s faster)")
     r.add_argument("--scale", type=float, default=None,
                    help="multiply the target's coordinates by this first: o3dskin works in metres (0.001 for a "
                         "scan in millimetres, 0.01 for centimetres); the rig is written in metres")

@@ -393,23 +393,50 @@ _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is regi
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
+_TEMPLATE_GEODESICS_VERSION = "1"
+
+
+def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
+    """The template's 5 tip vertices and their geodesic distance fields, cached on disk by the template's
+    content hash (about a second of heat-method solves that every fresh process would repeat)."""
+    from .basis import default_cache_dir
+    from .template import _atomic_savez
+
+    path = default_cache_dir() / f"tips-{_TEMPLATE_GEODESICS_VERSION}-{template.content_hash()[:20]}.npz"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                tip_idx, fields = z["tips"].astype(np.int64), z["fields"]
+            if tip_idx.shape == (5,) and fields.shape == (5, template.n_vertices):
+                return tip_idx, fields
+        except Exception:  # noqa: BLE001 - a corrupt cache file is recomputed
+            pass
+    V, F = template.vertices, template.faces
+    geo = HeatGeodesics(V, F)
+    tips = template_tips(template)
+    # the tips the target side will find are geodesic extremities: take the template's own (same method),
+    # each role the extremity nearest its bone-based guess (e.g. the big toe, not the foot's outer edge)
+    ext, _ = geodesic_tips(geo, template.n_vertices, 8)
+    guess = V[[tips[r] for r in TIP_ROLES]]
+    dd = np.linalg.norm(V[ext][None] - guess[:, None], axis=2)
+    tip_idx = np.array([ext[np.argmin(dd[r])] if dd[r].min() < 0.15 else tips[TIP_ROLES[r]] for r in range(5)])
+    fields = np.array([geo(i) for i in tip_idx])
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_savez(path, dict(tips=tip_idx, fields=fields))
+    except OSError:  # a read-only cache folder only costs the time
+        pass
+    return tip_idx, fields
+
+
 def _template_data(template: Template):
     key = "corr_v2"
     if key not in template._cache:
         from .basis import template_basis
         from .geometry import vertex_areas
 
-        V, F = template.vertices, template.faces
-        mass = vertex_areas(V, F)
-        geo = HeatGeodesics(V, F)
-        tips = template_tips(template)
-        # the tips the target side will find are geodesic extremities: take the template's own (same method),
-        # each role the extremity nearest its bone-based guess (e.g. the big toe, not the foot's outer edge)
-        ext, _ = geodesic_tips(geo, template.n_vertices, 8)
-        guess = V[[tips[r] for r in TIP_ROLES]]
-        dd = np.linalg.norm(V[ext][None] - guess[:, None], axis=2)
-        tip_idx = np.array([ext[np.argmin(dd[r])] if dd[r].min() < 0.15 else tips[TIP_ROLES[r]] for r in range(5)])
-        fields = np.array([geo(i) for i in tip_idx])
+        mass = vertex_areas(template.vertices, template.faces)
+        tip_idx, fields = _template_geodesics(template)
         rootA = float(np.sqrt(mass.sum()))
         rings, keys = geodesic_rings(fields, mass, rootA)
         lengths = _limb_lengths(fields[:, tip_idx]) / rootA

@@ -173,17 +173,16 @@ def registered_joints(template, corr) -> np.ndarray:
 
 
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,
-        rest_mode: str = "schedule", skeleton_method: str = "registration") -> RiggedTarget:
+        rest_mode: str = "schedule", skeleton_method: str = "functional") -> RiggedTarget:
     """Rig ``target`` (a path, an Open3D mesh / point cloud, an (n, 3) array, (points, faces), a Shape) with
     ``template`` (default: the embedded MakeHuman body with the game_engine rig).
 
     Stages: clean -> correspondence -> weights (``method``) -> skeleton -> rest pose.
-    ``skeleton_method``: ``registration`` (default: the registered, body-adapted template's own joints — no
-    spectral basis of the target needed; 18.2 mm mean joint error on the benchmark's 29 well-mapped targets),
-    ``functional`` (the seed's ring regressor carried through the functional map C: 14.6 mm there, but the
-    target's eigenbasis costs ~1.5-2 s on a 60k-point cloud, and its worst joints are worse on the demo) or
-    ``p2p`` (the regressor through the point-to-point map). ``progress(stage_index, n_stages, name)`` is called between
-    stages.
+    ``skeleton_method``: ``functional`` (default: the seed's ring regressor carried through the functional map;
+    the lowest joint errors of the three in docs/benchmarks_rig.md, ~0.5 s on a 60k-point cloud), ``p2p`` (the
+    regressor through the point-to-point map) or ``registration`` (the registered, body-adapted template's own
+    joints: free, but they follow the template's smooth shape rather than the target's surface).
+    ``progress(stage_index, n_stages, name)`` is called between stages.
     """
     from .correspondence import correspond
     from .geometry import as_shape, clean, load_geometry

@@ -789,6 +789,7 @@ def _keep_inside(template, P, faces, normals, J, R, rinfo, skinned, tp):
     J0 = J.copy()
     J = J.copy()
     moved = []
+    all_areas = None
     for q in np.flatnonzero(skinned & resolved):
         idx = np.asarray(tree.query_ball_point(J0[q], 3.0 * rad[q]), np.int64)
         if len(idx) < 8:
@@ -796,7 +797,9 @@ def _keep_inside(template, P, faces, normals, J, R, rinfo, skinned, tp):
         X, N = P[idx], normals[idx]
         if faces is None:
             N = _axis_oriented(X, N, _bone_segments(s, J0, q))
-        area = _point_areas(P, tree, idx, faces)
+        if all_areas is None:  # every point's area at once: one batched query instead of one per joint
+            all_areas = _point_areas(P, tree, np.arange(len(P)), faces)
+        area = all_areas[idx]
 
         def tests(Q):
             d = X[None, :, :] - Q[:, None, :]

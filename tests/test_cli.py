@@ -49,8 +49,10 @@ def fake_rig(monkeypatch, case_rig):
     """``o3dskin.rig.rig`` replaced by the ground truth (the CLI wiring is under test, not the rigging)."""
     calls = []
 
-    def fake(target, template=None, *, method="refined", landmarks=None, seed=0, progress=None):
-        calls.append(dict(n=target.n_points, template=template.name, method=method, landmarks=landmarks, seed=seed))
+    def fake(target, template=None, *, method="refined", landmarks=None, seed=0, progress=None,
+             skeleton_method="functional"):
+        calls.append(dict(n=target.n_points, template=template.name, method=method, landmarks=landmarks, seed=seed,
+                          skeleton=skeleton_method))
         if progress is not None:
             progress("weights", 1, 2)
             progress("weights", 2, 2)
@@ -88,14 +90,16 @@ def test_rig_to_npz_and_glb(capsys, files, tmp_path, fake_rig):
     code, out, err = run(capsys, "rig", files / "target.ply", "-o", tmp_path / "r.npz", "--method", "p2p",
                          "--seed", "3")
     assert code == 0, err
-    assert fake_rig[-1] == dict(n=2500, template="makehuman/game_engine", method="p2p", landmarks=None, seed=3)
+    assert fake_rig[-1] == dict(n=2500, template="makehuman/game_engine", method="p2p", landmarks=None, seed=3,
+                                skeleton="functional")
     assert "r.npz" in out and "2500 points" in out
     from o3dskin.animate import load_rig
 
     assert load_rig(tmp_path / "r.npz").n_points == 2500
-    code, out, err = run(capsys, "rig", files / "target.ply", "--rig", "cmu_mb", "-o", tmp_path / "r.glb")
+    code, out, err = run(capsys, "rig", files / "target.ply", "--rig", "cmu_mb", "-o", tmp_path / "r.glb",
+                         "--skeleton", "registration")
     assert code == 0, err
-    assert fake_rig[-1]["template"] == "makehuman/cmu_mb"
+    assert fake_rig[-1]["template"] == "makehuman/cmu_mb" and fake_rig[-1]["skeleton"] == "registration"
     assert load_rig(tmp_path / "r.glb").n_points == 2500
 
 
