@@ -124,25 +124,10 @@ def _fps(v) -> float | None:
 
 
 def _load_target(path: Path):
-    """A geometry file as an :class:`o3dskin.geometry.Shape` (``.glb``/``.gltf`` through Open3D or the rig reader)."""
-    from .geometry import as_shape, load_geometry
+    """A geometry file as an :class:`o3dskin.geometry.Shape` (``.glb``/``.gltf`` included)."""
+    from .geometry import load_geometry
 
-    if path.suffix.lower() not in (".glb", ".gltf"):
-        return load_geometry(path)
-    import numpy as np
-    import open3d as o3d
-
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        m = o3d.io.read_triangle_mesh(str(path))
-    if len(m.triangles):
-        return as_shape(m, name=path.name)
-    from .gltf import read_rigged_glb
-
-    try:
-        g = read_rigged_glb(path)
-    except ValueError as e:
-        raise CLIError(f"cannot read the target: {e}") from None
-    return as_shape((np.asarray(g.vertices), np.asarray(g.faces, np.int64).reshape(-1, 3)), name=path.name)
+    return load_geometry(path)
 
 
 def _template(name: str | None, rig_name: str | None):

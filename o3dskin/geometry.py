@@ -41,7 +41,8 @@ __all__ = [
     "mesh_components", "point_cloud_components", "estimate_point_normals", "median_spacing", "SUPPORTED_EXTENSIONS",
 ]
 
-MESH_EXTENSIONS = (".ply", ".obj", ".off", ".stl")
+MESH_EXTENSIONS = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
+GLTF_EXTENSIONS = (".glb", ".gltf")
 POINT_EXTENSIONS = (".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts")
 ARRAY_EXTENSIONS = (".npy", ".npz")
 SUPPORTED_EXTENSIONS = MESH_EXTENSIONS + POINT_EXTENSIONS + ARRAY_EXTENSIONS
@@ -268,11 +269,26 @@ def _read_obj(p: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None
     return points, faces, colors
 
 
+def _read_gltf(p: Path):
+    """(points, faces) of a .glb/.gltf: Open3D's reader, or the rigged-glTF reader where Open3D finds no
+    triangles (skinned characters, several meshes)."""
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(p))
+    if len(m.triangles):
+        return np.asarray(m.vertices), np.asarray(m.triangles)
+    from .gltf import read_rigged_glb
+
+    g = read_rigged_glb(p)
+    return np.asarray(g.vertices), np.asarray(g.faces, np.int64).reshape(-1, 3)
+
+
 def load_geometry(path: str | os.PathLike) -> Shape:
     """Read a mesh or point cloud file into a (not yet cleaned) :class:`Shape`.
 
     Supported: ``.ply .off .stl`` (Open3D ``read_triangle_mesh``; a file without triangles is read
-    as a point cloud), ``.obj`` (own reader: keeps the file's vertex order, fan-triangulates quads/polygons), ``.pcd .xyz .xyzn .xyzrgb .pts`` (``read_point_cloud``), ``.npy`` ((n, 3) points)
+    as a point cloud), ``.glb .gltf`` (Open3D, else :func:`o3dskin.gltf.read_rigged_glb` for skinned files: the
+    mesh in its bind pose), ``.obj`` (own reader: keeps the file's vertex order, fan-triangulates quads/polygons), ``.pcd .xyz .xyzn .xyzrgb .pts`` (``read_point_cloud``), ``.npy`` ((n, 3) points)
     and ``.npz`` (``points`` or ``vertices``, optional ``faces``, optional ``normals``).
     Coordinates are expected in metres (see :func:`clean`'s ``scale``).
     """
@@ -320,6 +336,8 @@ def load_geometry(path: str | os.PathLike) -> Shape:
         with _quiet_o3d():
             if ext == ".obj":
                 points, faces, colors = _read_obj(p)
+            elif ext in GLTF_EXTENSIONS:
+                points, faces = _read_gltf(p)
             elif ext in MESH_EXTENSIONS:
                 m = o3d.io.read_triangle_mesh(str(p), enable_post_processing=False)
                 points = np.asarray(m.vertices)

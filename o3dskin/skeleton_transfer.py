@@ -453,18 +453,34 @@ def functional_regressor(template: Template, k: int = 60, *, basis: str = "skinn
     return template._cache[key]
 
 
-def coverage(template: Template, template_points: np.ndarray, spacing: float | None = None) -> np.ndarray:
+def coverage(template: Template, template_points: np.ndarray, spacing: float | None = None,
+             faces: np.ndarray | None = None) -> np.ndarray:
     """(n_template,) in (0, 1]: how well each template vertex is covered by the target, from the distance (template
-    space) to the nearest mapped target point — ~0 inside holes and occluded patches."""
+    space) to the nearest mapped target point — ~0 inside holes and occluded patches.
+
+    ``faces``: the target's triangles (meshes). A mapped triangle covers the template between its corners, so
+    each mapped point's reach is also its longest mapped edge (capped at 4x the median): a low-polygon character
+    has vertices far apart on its torso, and no hole there."""
     tree = cKDTree(template_points)
-    d, _ = tree.query(template.vertices, k=1, workers=-1)
+    d, nearest = tree.query(template.vertices, k=1, workers=-1)
     if spacing is None:
         dd, _ = tree.query(template_points[:: max(1, len(template_points) // 5000)], k=2)
         edge = np.median(np.linalg.norm(template.vertices[template.faces[:, 0]] - template.vertices[template.faces[:, 1]],
                                         axis=1)) if len(template.faces) else 0.0
         spacing = max(float(np.median(dd[:, 1])), float(edge))
-    # 1 up to 1.5 x the spacing (sampling gaps), then a Gaussian fall-off
-    return np.maximum(np.exp(-(np.maximum(d - 1.5 * spacing, 0.0) / (1.5 * spacing)) ** 2), 1e-3)
+    reach = np.full(len(template_points), float(spacing))
+    if faces is not None and np.size(faces):
+        F = np.asarray(faces, np.int64).reshape(-1, 3)
+        e = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        ln = np.linalg.norm(template_points[e[:, 0]] - template_points[e[:, 1]], axis=1)
+        ln = np.minimum(ln, 4.0 * float(np.median(ln)))
+        longest = np.zeros(len(template_points))
+        np.maximum.at(longest, e[:, 0], ln)
+        np.maximum.at(longest, e[:, 1], ln)
+        reach = np.maximum(reach, longest / 1.5)
+    s = reach[nearest]
+    # 1 up to 1.5 x the reach (sampling gaps), then a Gaussian fall-off
+    return np.maximum(np.exp(-(np.maximum(d - 1.5 * s, 0.0) / (1.5 * s)) ** 2), 1e-3)
 
 
 def _functional_joints(template: Template, f: np.ndarray, cov: np.ndarray, k: int, basis: str, threshold: float,
@@ -668,7 +684,7 @@ def transfer_skeleton(template: Template, target_points, corr, method: str = "fu
     tp = _corr_template_points(template, corr, n)
     inv = cKDTree(tp).query(template.vertices, k=1, workers=-1)[1]
     f = P[inv]                                       # target coordinates pulled back to the template
-    cov = coverage(template, tp)
+    cov = coverage(template, tp, faces=faces)
     info: dict = {"method": method, "uncovered": float(np.mean(cov < 0.5))}
     if fill_holes is None:
         fill_holes = method == "functional"
@@ -770,6 +786,8 @@ def _keep_inside(template, P, faces, normals, J, R, rinfo, skinned, tp):
     the local cross-section, that reaches winding > 0.6. Joints of parts thinner than 3 point spacings are left."""
     s = template.skeleton
     idx = np.flatnonzero(skinned)
+    if len(idx) < 2:  # nothing (reliably seen) to check
+        return J, []
     scale = float(np.sqrt(np.sum(np.var(J[idx], 0)) / max(np.sum(np.var(s.heads[idx], 0)), 1e-12)))
     if normals is None:
         if faces is not None:

@@ -403,3 +403,12 @@ def test_modular_body_parts_kept_tiny_inner_parts_dropped():
     # dropped eye vertices scatter onto the nearest body vertex
     eye_to = s.points[s.inverse_map[off[2]:off[3]]]
     assert np.all(np.linalg.norm(eye_to, axis=1) > 0.99)
+
+
+def test_load_a_rigged_glb_target():
+    # a skinned character as a target file: its mesh (bind pose), for rig("x.glb") and the CLI alike
+    from pathlib import Path
+
+    sh = load_geometry(Path(__file__).parent / "data" / "CesiumMan.glb")
+    assert sh.is_mesh and sh.n_points > 1000 and len(sh.faces) > 1000
+    assert np.all(np.isfinite(sh.points))

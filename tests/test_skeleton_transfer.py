@@ -142,3 +142,22 @@ def test_bad_inputs(tpl, gen):
     with pytest.raises(SkeletonTransferError, match="threshold"):
         joint_regressor(tpl, threshold=1.5)
     assert issubclass(SkeletonTransferError, ValueError)
+
+
+def test_coverage_of_a_low_polygon_mesh(tpl):
+    # a 600-triangle copy of the body: vertices far apart on the torso, yet no hole anywhere
+    import open3d as o3d
+
+    from o3dskin.synth import closest_on_mesh
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(tpl.vertices), o3d.utility.Vector3iVector(tpl.faces))
+    low = m.simplify_quadric_decimation(600)
+    V, F = np.asarray(low.vertices), np.asarray(low.triangles)
+    tp = closest_on_mesh(tpl.vertices, tpl.faces, V)[0]
+    assert np.mean(coverage(tpl, tp, faces=F) < 0.5) < 0.02
+    # a hole stays a hole: the triangles around a removed patch do not span it
+    hole = np.linalg.norm(V - V[np.argmax(V[:, 1])], axis=1) < 0.2  # the top of the head
+    keep = ~np.any(hole[F], axis=1)
+    cov = coverage(tpl, tp[~hole], faces=np.cumsum(~hole)[F[keep]] - 1)
+    top = np.linalg.norm(tpl.vertices - V[np.argmax(V[:, 1])], axis=1) < 0.05
+    assert np.mean(cov[top] < 0.5) > 0.5
