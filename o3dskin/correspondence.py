@@ -390,6 +390,10 @@ _LAM_SHAPE_FINAL = 1e-3
 _REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
 _REFINE_POINTS = 4000  # ... and for the final refinement
 _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
+# the refinement's prior on the rest-shape displacement itself: without it shape and global scale trade freely
+# (a uniformly inflated shape at a smaller scale fits as well) and the displacement drifts tangentially, which
+# slides the surface embedding; the hypotheses' registrations go without (their choice does not gain from it)
+_SHAPE_PRIOR_FINAL = 1e-3
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
@@ -756,7 +760,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine:
         for max_d, cmin in _REFINE:
             Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
-                                      anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[1], solve_scale=True)
+                                      anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[1], solve_scale=True,
+                                      shape_prior=_SHAPE_PRIOR_FINAL)
         info["registration_rms"] = rms
     poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
     posed_all, _, G = reg.posed(Rw, trans)

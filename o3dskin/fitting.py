@@ -277,7 +277,8 @@ class LBSRegistration:
         return float(np.sqrt(np.mean(np.minimum(d, max_dist) ** 2)))
 
     def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
-             anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False):
+             anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False,
+             shape_prior: float = 0.0):
         """One Gauss-Newton step; returns updated (Rw, trans) and the rms residual.
 
         ``pairs=None``: point-to-plane on closest-point pairs (both directions) within ``max_dist`` whose normals
@@ -285,7 +286,9 @@ class LBSRegistration:
         pairs, robust scale ``max_dist``.  ``anchors=(template vertex ids, target points)`` adds fixed
         point-to-point pairs (robust scale ``anchor_scale``) to the closest-point terms, their total weight
         ``anchor_weight`` times that of the surface terms: they keep the registration from sliding along limbs.
-        ``solve_scale``: also update the global :attr:`scale`.
+        ``solve_scale``: also update the global :attr:`scale`. ``shape_prior``: weight of a prior pulling the
+        rest-shape displacement itself to zero (``lam_shape`` only damps its increments), so the global scale,
+        not an inflated shape, takes a body's size.
         """
         P, M, G = self.posed(Rw, trans)
 
@@ -340,7 +343,11 @@ class LBSRegistration:
         if solve_shape and self.Phi is not None:
             k = self.Phi.shape[1]
             ev = self.evals if self.evals is not None else np.ones(k)
-            reg[3 * B + 3: 3 * B + 3 + 3 * k] = lam_shape * scale * np.tile(1.0 + 10.0 * ev / max(ev[-1], 1e-12), 3)
+            wk = np.tile(1.0 + 10.0 * ev / max(ev[-1], 1e-12), 3)
+            reg[3 * B + 3: 3 * B + 3 + 3 * k] = (lam_shape + shape_prior) * scale * wk
+            if shape_prior > 0:  # a prior on the displacement itself (not only on its increment): size is the
+                # global scale's, the shape takes only what the scale cannot explain
+                g[3 * B + 3: 3 * B + 3 + 3 * k] += shape_prior * scale * wk * self.c.T.ravel()
         if solve_scale:
             reg[-1] = 1e-6 * scale
         A[np.diag_indices_from(A)] += reg

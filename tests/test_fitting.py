@@ -42,6 +42,30 @@ def test_shape_and_scale_steps_recover_a_known_deformation():
     assert abs(reg.scale - 1.15) < 1e-3
 
 
+def test_shape_prior_leaves_size_to_the_scale():
+    """A shape basis that can inflate the body (it holds the coordinate functions) trades with the global scale;
+    the prior on the displacement makes the scale take a bigger body's size and keeps the shape near zero."""
+    tpl = load_template()
+    n = tpl.n_vertices
+    rng = np.random.default_rng(1)
+    Phi = np.linalg.qr(np.c_[tpl.vertices - tpl.vertices.mean(0), rng.normal(size=(n, 3))])[0] * np.sqrt(n) * 0.01
+    out = {}
+    for prior in (0.0, 1e-2):
+        reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)),
+                              shape_basis=Phi, shape_evals=np.ones(6))
+        reg.c[:] = rng.normal(scale=2.0, size=reg.c.shape)  # start inflated the wrong way
+        Rw, trans = np.repeat(np.eye(3)[None], tpl.skeleton.n_bones, 0), np.zeros(3)
+        ids = np.arange(0, n, 5)
+        for _ in range(20):
+            Rw, trans, _ = reg.step(Rw, trans, 1.0, -1.0, lam_pose=1e-6, solve_shape=True, lam_shape=1e-6,
+                                    pairs=(ids, 1.2 * tpl.vertices[ids]), solve_scale=True, shape_prior=prior)
+        out[prior] = (reg.scale, np.sqrt(3 * np.mean((reg.rest_vertices() - tpl.vertices) ** 2)),
+                      np.abs(reg.posed(Rw, trans)[0][:n] - 1.2 * tpl.vertices).max())
+    scale, shape_rms, fit = out[1e-2]
+    assert abs(scale - 1.2) < 0.01 and shape_rms < 0.005 and fit < 0.01, out
+    assert out[0.0][1] > 2 * shape_rms  # without the prior the start's inflation stays
+
+
 def test_virtual_points_are_pair_only():
     tpl, reg, Rw, _ = _setup(False)
     import scipy.sparse as sp
