@@ -385,10 +385,10 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
 
 _ANCHOR_W = (0.1, 0.0)  # weight of the ring anchors during the hypotheses' registration / the refinement
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
-_REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6), (0.015, 0.6), (0.015, 0.6))  # (max pair distance, min cos)
+_REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6)) + ((0.015, 0.6),) * 7  # (max pair distance, min cos)
 _LAM_SHAPE_FINAL = 1e-3
 _REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
-_REFINE_POINTS = 4000  # ... and for the final refinement
+_REFINE_POINTS = 3000  # ... and for the final refinement
 _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
 # the refinement's prior on the rest-shape displacement itself: without it shape and global scale trade freely
 # (a uniformly inflated shape at a smaller scale fits as well) and the displacement drifts tangentially, which

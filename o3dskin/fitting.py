@@ -143,6 +143,13 @@ def descendant_matrix(parents: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(B, B))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (broadcasting), without np.cross's per-call overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 class LBSRegistration:
     """Gauss-Newton registration of a posed (and optionally deformed) template to target points.
 
@@ -217,7 +224,12 @@ class LBSRegistration:
     def _rest(self) -> np.ndarray:
         if self.c is None:
             return self.V
-        return self.V + self.Phi @ self.c
+        key = getattr(self, "_rest_key", None)
+        if key is not None and key[0] is self.Phi and np.array_equal(key[1], self.c):
+            return key[2]
+        X = self.V + self.Phi @ self.c
+        self._rest_key = (self.Phi, self.c.copy(), X)
+        return X
 
     def rest_joints(self) -> np.ndarray:
         """The rest joints of the (possibly shape-adapted) template."""
@@ -253,7 +265,7 @@ class LBSRegistration:
             nF = len(self.F)
             self._vf = sp.csr_matrix((np.ones(3 * nF), (self.F.T.ravel(), np.tile(np.arange(nF), 3))),
                                      shape=(len(self.V), nF))
-        fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+        fn = _cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
         vn = self._vf @ fn
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
@@ -316,8 +328,8 @@ class LBSRegistration:
         s = self.scale
         heads = s * G[:, :3, 3]
         Sd = self.S[vi].toarray()
-        pxn = np.cross(P[vi], nn)
-        Jrot = (Sd[:, :, None] * (pxn[:, None, :] - np.cross(heads[None, :, :], nn[:, None, :]))).reshape(len(vi), 3 * B)
+        pxn = _cross(P[vi], nn)
+        Jrot = (Sd[:, :, None] * (pxn[:, None, :] - _cross(heads[None, :, :], nn[:, None, :]))).reshape(len(vi), 3 * B)
         cols = [Jrot, s * nn]
         if solve_shape and self.Phi is not None:
             a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = s R^T n
