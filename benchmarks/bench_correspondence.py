@@ -3,6 +3,7 @@
 
     python benchmarks/bench_correspondence.py [--n 12] [--seed 0]
     python benchmarks/bench_correspondence.py --million      # one 1M-point cloud: time and peak memory
+    python benchmarks/bench_correspondence.py --wide         # 36 more hard cases: other seeds, contact/action/walk
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
 styles cycled, self-contact and walk frames included). A point counts as flipped when its mapped template point
@@ -24,31 +25,41 @@ def main():
     ap.add_argument("--n", type=int, default=12, help="cases per kind")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--million", action="store_true", help="only time one 1M-point cloud (and its peak memory)")
+    ap.add_argument("--wide", action="store_true",
+                    help="36 other hard cases instead: seeds 0-5 (other cases than the main set's), self-contact clouds of 20k and 40k points, "
+                         "action and walk clouds, remeshed self-contact and action")
     a = ap.parse_args()
     tpl = load_template()
     if a.million:
         return million(tpl, a.seed)
-    gen = Generator(a.seed)
     styles = ["apose", "relaxed", "raised", "action", "contact", "walk"]
+    if a.wide:
+        plan = [(seed, 10 * seed + j, kind, style, n, j) for seed in range(6) for j, (kind, style, n) in
+                enumerate([("cloud", "contact", 20000), ("cloud", "contact", 40000), ("cloud", "action", 30000),
+                           ("remeshed", "contact", None), ("cloud", "walk", 25000), ("remeshed", "action", None)])]
+    else:
+        plan = [(a.seed, i, kind, styles[i % len(styles)], None, i) for kind in ("same", "remeshed", "cloud")
+                for i in range(a.n)]
     rows = []
     correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))  # warm the template's cached spectral data
-    for kind in ("same", "remeshed", "cloud"):
-        for i in range(a.n):
-            c = gen.case(i, kind=kind, style=styles[i % len(styles)])
-            t0 = time.perf_counter()
-            sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
-            cor = correspond(tpl, sh, seed=i)
-            dt = time.perf_counter() - t0
-            gt = c.template_points[sh.index_map]
-            e = np.linalg.norm(cor.template_points - gt, axis=1)
-            em = np.linalg.norm(cor.template_points - gt * np.array([-1.0, 1.0, 1.0]), axis=1)
-            rows.append((kind, c.style, sh.n_points, e.mean() * 100, float(np.mean(em < e)), dt))
-            print(f"{kind:9s} {c.style:8s} {sh.n_points:6d} pts  err {e.mean()*100:6.2f} cm  "
-                  f"flipped {np.mean(em < e):5.2f}  {dt:5.1f} s", flush=True)
+    for seed, i, kind, style, npts, cseed in plan:
+        c = Generator(seed).case(i, kind=kind, style=style, n_points=npts)
+        t0 = time.perf_counter()
+        sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
+        cor = correspond(tpl, sh, seed=cseed)
+        dt = time.perf_counter() - t0
+        gt = c.template_points[sh.index_map]
+        e = np.linalg.norm(cor.template_points - gt, axis=1)
+        em = np.linalg.norm(cor.template_points - gt * np.array([-1.0, 1.0, 1.0]), axis=1)
+        rows.append((kind, c.style, sh.n_points, e.mean() * 100, float(np.mean(em < e)), dt))
+        print(f"{kind:9s} {c.style:8s} {sh.n_points:6d} pts  err {e.mean()*100:6.2f} cm  "
+              f"flipped {np.mean(em < e):5.2f}  {dt:5.1f} s", flush=True)
     print("\n| kind | cases | mean error (cm) | median case error (cm) | flipped targets (>50% points) | time / case (s, median) |")
     print("|---|---|---|---|---|---|")
     for kind in ("same", "remeshed", "cloud"):
         r = [x for x in rows if x[0] == kind]
+        if not r:
+            continue
         err = np.array([x[3] for x in r])
         fl = np.array([x[4] for x in r])
         t = np.array([x[5] for x in r])

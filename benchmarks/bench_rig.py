@@ -12,7 +12,8 @@ error from the map's) and ``auto`` (:func:`o3dskin.correspondence.correspond`) �
 * joint error (mm, mean / max over the skinned bones, averaged over the cases) of the regressor carried through
   the functional map (``functional``, the default) and through the point-to-point map (``p2p``);
 * rest-pose point error (mm, mean / 95th percentile over the points) for each mode (``schedule``,
-  ``fixed-lambda``, ``no-reg``) of the default pipeline (functional joints + surface markers, ``init="aim"``);
+  ``fixed-lambda``, ``no-reg``) of the benchmark's pipeline (functional joints + surface markers, ``init="aim"``),
+  and rig()'s own (functional joints, no markers, started from the correspondence's pose);
 * twist (mean |twist| about the bone axes, degrees, non-root skinned bones) per mode — for the default pipeline
   and for the seed's set-up (joints only, stage-1 initialisation ``init="kabsch"``, the Figure 6 ablation);
 * time per target of this step (transfer + markers + rest pose + un-posing; correspondence and weights excluded).
@@ -93,7 +94,7 @@ def run_case(template, case, shape, corr, weights, ref_tpl, ref_raw):
         dt = time.perf_counter() - t0
         e = np.linalg.norm(J - case.joints, axis=1)[sk] * 1000.0
         out[method] = dict(mean=float(e.mean()), max=float(e.max()), time=dt, J=J)
-    if getattr(corr, "registered_joints", None) is not None:  # what rig() uses by default
+    if getattr(corr, "registered_joints", None) is not None:  # the registration's own joints
         e = np.linalg.norm(np.asarray(corr.registered_joints) - case.joints, axis=1)[sk] * 1000.0
         out["registration"] = dict(mean=float(e.mean()), max=float(e.max()))
     J = out["functional"]["J"]
@@ -112,6 +113,12 @@ def run_case(template, case, shape, corr, weights, ref_tpl, ref_raw):
         out["modes"][mode] = dict(mean=float(e.mean()), p95=float(np.percentile(e, 95)), raw_mean=float(er.mean()),
                                   raw_p95=float(np.percentile(er, 95)), twist=info["mean_twist_deg"],
                                   twist_seed=seed_info["mean_twist_deg"], fit=info["rms_mm"], time=dt, rest=rest)
+    # rig()'s own path: the same joints, no surface markers, started from the correspondence's pose
+    trans0 = J[0] - scaled_rest_joints(template.skeleton, J)[0]
+    pose, trans, info = recover_rest_pose(template, J, mode="schedule", init=(np.asarray(corr.pose), trans0))
+    rest, _ = unpose(shape.points, weights, template, pose, trans, joints=np.asarray(info.get("joints", J)))
+    e = centred_error(rest, ref_tpl)
+    out["rig"] = dict(mean=float(e.mean()), p95=float(np.percentile(e, 95)))
     out["time"] = out["functional"]["time"] + t_mk + out["modes"]["schedule"]["time"]
     tw = np.degrees(np.abs(twist_angles(template, case.poses)))
     sel = sk & (np.arange(len(sk)) > 0)
@@ -126,8 +133,8 @@ def transferred_weights(template, shape, corr):
 
 
 def table(results, maps) -> str:
-    lines = ["| kind | map | joints functional mean / max (mm) | joints p2p mean / max (mm) | "
-             "joints registration (rig default) mean / max (mm) | "
+    lines = ["| kind | map | joints functional (rig default) mean / max (mm) | joints p2p mean / max (mm) | "
+             "joints registration mean / max (mm) | "
              + " | ".join(f"rest {m} mean / p95 (mm)" for m in MODES) + " | twist "
              + " / ".join(MODES) + " (°) | seed set-up twist (°) | time / target (s) |",
              "|---|---|---|---|---|" + "---|" * len(MODES) + "---|---|---|"]
@@ -188,9 +195,11 @@ def overall(results, mp) -> str:
             f"per-target maxima; worst target {jx:.1f} mm); schedule rest points mean {np.mean([x['mean'] for x in s]):.1f}"
             f" mm, 95th pct {np.mean([x['p95'] for x in s]):.1f} mm; schedule has the least twist on {least}/{len(rs)}"
             f" targets; median time {np.median([r['time'] for r in rs]):.2f} s"
-            + (f"; registration joints (rig default) mean {np.mean([r['registration']['mean'] for r in rs]):.1f} mm,"
+            + (f"; registration joints mean {np.mean([r['registration']['mean'] for r in rs]):.1f} mm,"
                f" max {np.mean([r['registration']['max'] for r in rs]):.1f} mm (mean of the per-target maxima)"
-               if all("registration" in r for r in rs) else ""))
+               if all("registration" in r for r in rs) else "")
+            + f"; rig()'s rest pose (no markers, started from the map's pose) mean "
+              f"{np.mean([r['rig']['mean'] for r in rs]):.1f} mm, 95th pct {np.mean([r['rig']['p95'] for r in rs]):.1f} mm")
 
 
 # ------------------------------------------------------------------------------------------------ figure
@@ -393,7 +402,8 @@ generator's true correspondence (this step's own error), "auto" = `o3dskin.corre
   averaged over the targets. `functional` = the default transfer (regressor through the functional map, in the
   template's eigen + skinning function space, coverage-weighted); `p2p` = the regressor through the inverted
   point map (baseline).
-* Rest-pose points: the default pipeline (functional joints, surface markers, `init="aim"`) per mode; error of
+* Rest-pose points: the benchmark's pipeline (functional joints, surface markers, `init="aim"`) per mode, and
+  (summary lines) `rig()`'s own (functional joints, no markers, started from the correspondence's pose); error of
   each point against the true rest pose expressed in the template's rest directions (see
   `benchmarks/bench_rig.py`), both sides centred; mean and 95th percentile per target, averaged over targets.
   Un-posing uses the true weights with the GT map and `weights.transfer_weights(..., "refined")` with the auto

@@ -394,6 +394,7 @@ _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is regi
 # (a uniformly inflated shape at a smaller scale fits as well) and the displacement drifts tangentially, which
 # slides the surface embedding; the hypotheses' registrations go without (their choice does not gain from it)
 _SHAPE_PRIOR_FINAL = 1e-3
+_WORKERS = max(1, min(2, __import__("os").cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
@@ -645,20 +646,23 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
                           joint_regressor=joint_regressor(template))
 
-    def fit(ids, tgt):
-        """Similarity, then LBS pose + scale on fixed pairs; returns (Rw, trans, scale, pair distances)."""
-        s0, R, t = _similarity(reg.V[ids], tgt)
+    def fit(r, ids, tgt):
+        """Similarity, then LBS pose + scale on fixed pairs (registration ``r``, a private copy); returns
+        (Rw, trans, scale, pair distances)."""
+        s0, R, t = _similarity(r.V[ids], tgt)
         poses = np.zeros((skel.n_bones, 3))
         poses[0] = matrix_to_axis_angle(R)
-        reg.c[:] = 0.0
-        reg.scale = s0
-        poses, trans = reg.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
-                                     solve_scale=True)
+        r.c[:] = 0.0
+        r.scale = s0
+        poses, trans = r.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
+                                   solve_scale=True)
         Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
-        return Rw, trans, reg.scale, np.linalg.norm(reg.posed(Rw, trans)[0][ids] - tgt, axis=1)
+        return Rw, trans, r.scale, np.linalg.norm(r.posed(Rw, trans)[0][ids] - tgt, axis=1)
 
-    cands, seen = [], set()
-    for h, perm in enumerate(hyps):
+    def pair_fit(item):
+        """One labelling: its ring pairs, the pose fit to them, unusable limbs dropped."""
+        h, perm = item
+        r = reg.resampled_copy()
         core = perm[1] < 0  # head and feet only: both arms start hanging down
         perm = np.where(perm < 0, perm[0], perm)
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
@@ -678,52 +682,70 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             keep = ~np.isin(roles, (1, 2, 5))
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             dropped = ["hand_l", "hand_r"]
-        Rw, trans, scale, dist = fit(ids, tgt)
+        Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under): its
         # rings cannot fit; drop that limb (and the torso rings, whose limb mask it spoils) and fit again
         for _ in range(0 if core else 2):
-            med = np.array([np.median(dist[roles == r]) if np.any(roles == r) else 0.0 for r in range(6)])
-            present = [r for r in range(1, 5) if np.any(roles == r)]
-            worst = max(present, key=lambda r: med[r])
-            others = [med[r] for r in range(5) if r != worst and np.any(roles == r)]
+            med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
+            present = [q for q in range(1, 5) if np.any(roles == q)]
+            worst = max(present, key=lambda q: med[q])
+            others = [med[q] for q in range(5) if q != worst and np.any(roles == q)]
             if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
                 break
             keep = (roles != worst) & (roles != 5)
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
-            Rw, trans, scale, dist = fit(ids, tgt)
+            Rw, trans, scale, dist = fit(r, ids, tgt)
             dropped.append(TIP_ROLES[worst])
         for role in dropped:
             # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down
             if role.startswith("hand"):
                 Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
-        pair_d = float(np.median(dist))
-        info[f"hypothesis_{h}_pairs"] = pair_d
-        info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == r])), 4) if np.any(roles == r) else None
-                                         for r in range(6)]
+        return dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=float(np.median(dist)),
+                    roles=roles, dist=dist, dropped=dropped)
+
+    # the labellings are independent: two at a time on two cores (numpy and the KD-trees release the GIL)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+        fits = list(pool.map(pair_fit, enumerate(hyps)))
+    cands, seen = [], set()
+    for f in fits:
+        h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
+        dropped = f.pop("dropped")
+        info[f"hypothesis_{h}_pairs"] = f["pair"]
+        info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == q])), 4) if np.any(roles == q) else None
+                                         for q in range(6)]
         if dropped:
             info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
-        key = tuple(int(perm[r]) if np.any(roles == r) else -1 for r in range(5))
+        key = tuple(int(f["perm"][q]) if np.any(roles == q) else -1 for q in range(5))
         if key in seen:  # the same labelling once its unusable limbs are dropped
             continue
         seen.add(key)
-        cands.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=pair_d))
+        cands.append(dict(f, h=h))
         if progress:
             progress(h + 1, len(hyps) + max(1, n_registrations))
     info["t_pairs"] = time.perf_counter() - t0
     # ---- 3. surface registration of the best few; the best surface fit wins
     # a quick surface registration of every labelling (few points, few steps) ranks them; the best few get
     # the full one
-    screen = reg.resampled(800, seed + 2)
-    for c in cands:
+    screen0 = reg.resampled(800, seed + 2)
+
+    def screen_one(c):
+        screen = screen0.resampled_copy()
         screen.c[:] = 0.0
         screen.scale = c["scale"]
         Rw, trans = c["Rw"], c["trans"]
         for max_d, cmin in ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4)):
             Rw, trans, _ = screen.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
                                        anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
-        c["energy"] = _pose_energy(skel, Rw)
+        energy = _pose_energy(skel, Rw)
         # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too)
-        c["screen"] = screen.residual(Rw, trans) + _ENERGY_WEIGHT * c["energy"]
+        return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy
+
+    with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+        scores = list(pool.map(screen_one, cands))
+    for c, (energy, sc) in zip(cands, scores):
+        c["energy"], c["screen"] = energy, sc
         info[f"hypothesis_{c['h']}_screen"] = c["screen"]
         info[f"hypothesis_{c['h']}_energy"] = c["energy"]
     cands.sort(key=lambda c: c["screen"])

@@ -217,6 +217,14 @@ class LBSRegistration:
         other._sample(max_points, seed)
         return other
 
+    def resampled_copy(self) -> "LBSRegistration":
+        """An independent copy (own shape coefficients and scale) sharing the sample and the template data."""
+        import copy
+
+        other = copy.copy(self)
+        other.c = None if self.c is None else self.c.copy()
+        return other
+
     def rest_vertices(self) -> np.ndarray:
         """The (possibly shape-adapted) rest surface vertices."""
         return self._rest()[: self.ns]
