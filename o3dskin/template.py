@@ -228,15 +228,21 @@ def _atomic_savez(path: Path, data: dict) -> None:
 
 
 def _savez_fast(path, data: dict, level: int = 1) -> None:
-    """``np.savez_compressed`` at zlib level 1: a readable .npz, 3-4x faster to write than level 6, ~10% larger."""
+    """``np.savez_compressed`` at zlib level 1: a readable .npz, 3-4x faster to write than level 6, ~10% larger.
+    Large float64 arrays (coordinates: they hardly compress) are stored as they are, 4x faster again."""
     import zipfile
 
     from numpy.lib import format as npformat
 
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
         for name, value in data.items():
-            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
-                npformat.write_array(fh, np.asanyarray(value), allow_pickle=False)
+            a = np.asanyarray(value)
+            entry = f"{name}.npy"
+            if a.dtype == np.float64 and a.size >= 4096:
+                entry = zipfile.ZipInfo(entry)
+                entry.compress_type = zipfile.ZIP_STORED
+            with zf.open(entry, "w", force_zip64=True) as fh:
+                npformat.write_array(fh, a, allow_pickle=False)
 
 
 # ======================================================================================================
