@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from contextlib import contextmanager
 from pathlib import Path
+
+import numpy as np
 
 
 def default_file_mode() -> int:
@@ -35,3 +38,28 @@ def atomic_output(path, suffix: str | None = None):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_savez(path, data: dict) -> None:
+    """Write ``data`` as a .npz atomically (:func:`atomic_output`) with :func:`savez_fast`."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"{path}: expected a .npz file name")
+    with atomic_output(path) as tmp:
+        savez_fast(tmp, data)
+
+
+def savez_fast(path, data: dict, level: int = 1) -> None:
+    """``np.savez_compressed`` at zlib level 1: a readable .npz, 3-4x faster to write than level 6, ~10% larger.
+    Large float64 arrays (coordinates: they hardly compress) are stored as they are, 4x faster again."""
+    from numpy.lib import format as npformat
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
+        for name, value in data.items():
+            a = np.asanyarray(value)
+            entry = f"{name}.npy"
+            if a.dtype == np.float64 and a.size >= 4096:
+                entry = zipfile.ZipInfo(entry)
+                entry.compress_type = zipfile.ZIP_STORED
+            with zf.open(entry, "w", force_zip64=True) as fh:
+                npformat.write_array(fh, a, allow_pickle=False)

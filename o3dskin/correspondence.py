@@ -2,9 +2,10 @@
 
 No user input needed (optional landmark pairs). In order (details in :func:`correspond`):
 
-1. geodesic extremities of the target (heat method, potpourri3d: meshes and point clouds alike) labelled head /
-   hands / feet by their geodesic distance matrix and blob sizes, as several hypotheses (left/right mirrors,
-   feet sided independently, one tip allowed to be wrong);
+1. geodesic extremities of the target (heat method, potpourri3d, on meshes; on point clouds shortest paths in
+   a neighbourhood graph cut between touching sheets) labelled head / hands / feet by their geodesic distance
+   matrix and area profiles, as several hypotheses (left/right mirrors, feet sided independently, one tip
+   allowed to be wrong, head and feet only);
 2. for each hypothesis, geodesic *rings* around the tips (level sets of the distance, measured in each limb's
    own length) paired with the template's: their centroids lie on the limb axes, so an LBS pose + scale fit to
    them places every limb without front/back ambiguity;
@@ -18,6 +19,7 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
 from __future__ import annotations
 
 import itertools
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -84,8 +86,9 @@ class SheetGeodesics:
         return dijkstra(self.graph, directed=False, indices=int(src))
 
 
-def geodesic_tips(geo: HeatGeodesics, n_points: int, n_tips: int = 5, seed: int = 0):
-    """Extremities by geodesic farthest-point sampling; returns (indices, (n_tips, n) distance fields)."""
+def geodesic_tips(geo, n_points: int, n_tips: int = 5, seed: int = 0):
+    """Extremities by geodesic farthest-point sampling (``geo``: a :class:`HeatGeodesics` or
+    :class:`SheetGeodesics`); returns (indices, (n_tips, n) distance fields)."""
     rng = np.random.default_rng(seed)
     d0 = geo(int(rng.integers(n_points)))
     first = int(np.argmax(d0))
@@ -320,10 +323,6 @@ def closest_surface(V: np.ndarray, F: np.ndarray, Q: np.ndarray):
     return closest_on_mesh(V, F, Q)
 
 
-
-
-
-
 # ------------------------------------------------------------------------------------------------ geodesic rings
 # levels (in units of sqrt(body area)) of the geodesic rings around each tip: head to the neck, hands to the
 # shoulders, feet to the hips.  A ring's centroid lies inside the limb, on its axis: it does not care which
@@ -383,7 +382,7 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
     return R, keys
 
 
-_ANCHOR_W = (0.1, 0.0)  # weight of the ring anchors during the hypotheses' registration / the refinement
+_ANCHOR_WEIGHT = 0.1  # weight of the ring anchors in the hypotheses' registrations (none in the refinement)
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
 _REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6)) + ((0.015, 0.6),) * 7  # (max pair distance, min cos)
 _LAM_SHAPE_FINAL = 1e-3
@@ -394,7 +393,7 @@ _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is regi
 # (a uniformly inflated shape at a smaller scale fits as well) and the displacement drifts tangentially, which
 # slides the surface embedding; the hypotheses' registrations go without (their choice does not gain from it)
 _SHAPE_PRIOR_FINAL = 1e-3
-_WORKERS = max(1, min(2, __import__("os").cpu_count() or 1))  # threads for the independent hypotheses
+_WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
@@ -405,7 +404,7 @@ def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
     """The template's 5 tip vertices and their geodesic distance fields, cached on disk by the template's
     content hash (about a second of heat-method solves that every fresh process would repeat)."""
     from .basis import default_cache_dir
-    from .template import _atomic_savez
+    from ._io import atomic_savez
 
     path = default_cache_dir() / f"tips-{_TEMPLATE_GEODESICS_VERSION}-{template.content_hash()[:20]}.npz"
     if path.exists():
@@ -428,7 +427,7 @@ def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
     fields = np.array([geo(i) for i in tip_idx])
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_savez(path, dict(tips=tip_idx, fields=fields))
+        atomic_savez(path, dict(tips=tip_idx, fields=fields))
     except OSError:  # a read-only cache folder only costs the time
         pass
     return tip_idx, fields
@@ -451,8 +450,6 @@ def _template_data(template: Template):
                                     rings=rings, ring_keys={kk: i for i, kk in enumerate(keys)},
                                     Phi=basis.evecs[:, :SHAPE_K + 1], evals=basis.evals[:SHAPE_K + 1])
     return template._cache[key]
-
-
 
 
 def _geodesic_domain(shape, max_points: int, seed: int):
@@ -662,7 +659,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     def pair_fit(item):
         """One labelling: its ring pairs, the pose fit to them, unusable limbs dropped."""
         h, perm = item
-        r = reg.resampled_copy()
+        r = reg.copy()
         core = perm[1] < 0  # head and feet only: both arms start hanging down
         perm = np.where(perm < 0, perm[0], perm)
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
@@ -731,13 +728,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     screen0 = reg.resampled(800, seed + 2)
 
     def screen_one(c):
-        screen = screen0.resampled_copy()
+        screen = screen0.copy()
         screen.c[:] = 0.0
         screen.scale = c["scale"]
         Rw, trans = c["Rw"], c["trans"]
         for max_d, cmin in ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4)):
             Rw, trans, _ = screen.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                       anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
+                                       anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
         energy = _pose_energy(skel, Rw)
         # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too)
         return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy
@@ -761,7 +758,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         Rw, trans = c["Rw"], c["trans"]
         for max_d, cmin in schedule:
             Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                    anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[0], solve_scale=True)
+                                    anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
         res = reg.residual(Rw, trans)
         info[f"hypothesis_{c['h']}_residual"] = res
         # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
@@ -782,8 +779,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine:
         for max_d, cmin in _REFINE:
             Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
-                                      anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_W[1], solve_scale=True,
-                                      shape_prior=_SHAPE_PRIOR_FINAL)
+                                      solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL)
         info["registration_rms"] = rms
     poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
     posed_all, _, G = reg.posed(Rw, trans)

@@ -181,6 +181,7 @@ class LBSRegistration:
         self.target_normals_all = np.asarray(target_normals, float)
         self._sample(max_points, seed)
         self._vf = None  # vertex x face incidence, for normals (built on first use)
+        self._rest_key = None  # (basis, coefficients, rest vertices) of the last rest shape built
         self.Phi = shape_basis
         self.evals = shape_evals
         # joints that follow the rest-shape displacement (J = J0 + R Phi c): limbs change length, not only girth
@@ -207,22 +208,19 @@ class LBSRegistration:
         self.tsel = rng.choice(self.ns, min(max_points, self.ns), replace=False) if self.ns > max_points \
             else np.arange(self.ns)
 
-    def resampled(self, max_points: int, seed: int) -> "LBSRegistration":
-        """The same registration (template, weights, bases, current shape and scale) drawing its closest-point
-        pairs from a new sample of ``max_points``: cheaper than building another one."""
-        import copy
-
-        other = copy.copy(self)
-        other.c = None if self.c is None else self.c.copy()
-        other._sample(max_points, seed)
-        return other
-
-    def resampled_copy(self) -> "LBSRegistration":
+    def copy(self) -> "LBSRegistration":
         """An independent copy (own shape coefficients and scale) sharing the sample and the template data."""
         import copy
 
         other = copy.copy(self)
         other.c = None if self.c is None else self.c.copy()
+        return other
+
+    def resampled(self, max_points: int, seed: int) -> "LBSRegistration":
+        """A :meth:`copy` drawing its closest-point pairs from a new sample of ``max_points``: cheaper than
+        building another registration."""
+        other = self.copy()
+        other._sample(max_points, seed)
         return other
 
     def rest_vertices(self) -> np.ndarray:
@@ -232,7 +230,7 @@ class LBSRegistration:
     def _rest(self) -> np.ndarray:
         if self.c is None:
             return self.V
-        key = getattr(self, "_rest_key", None)
+        key = self._rest_key
         if key is not None and key[0] is self.Phi and np.array_equal(key[1], self.c):
             return key[2]
         X = self.V + self.Phi @ self.c

@@ -288,8 +288,8 @@ def load_geometry(path: str | os.PathLike) -> Shape:
 
     Supported: ``.ply .off .stl`` (Open3D ``read_triangle_mesh``; a file without triangles is read
     as a point cloud), ``.glb .gltf`` (Open3D, else :func:`o3dskin.gltf.read_rigged_glb` for skinned files: the
-    mesh in its bind pose), ``.obj`` (own reader: keeps the file's vertex order, fan-triangulates quads/polygons), ``.pcd .xyz .xyzn .xyzrgb .pts`` (``read_point_cloud``), ``.npy`` ((n, 3) points)
-    and ``.npz`` (``points`` or ``vertices``, optional ``faces``, optional ``normals``).
+    mesh in its bind pose), ``.obj`` (own reader: keeps the file's vertex order, fan-triangulates
+    quads/polygons), ``.pcd .xyz .xyzn .xyzrgb .pts`` (``read_point_cloud``), ``.npy`` ((n, 3) points) and ``.npz`` (``points`` or ``vertices``, optional ``faces``, optional ``normals``).
     Coordinates are expected in metres (see :func:`clean`'s ``scale``).
     """
     p = Path(path)
@@ -865,7 +865,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         area; point clouds: radius graph, sized by point count) closer to each other than about
         ``attach_ratio`` x the bounding-box diagonal form one body (modular characters, clothes, a separate
         head, holes in a scan). The largest body is kept, minus its parts smaller than ``min_part`` of it that
-        lie inside it (eyes, teeth; small parts outside — a mannequin's finger segments — are kept); other bodies are dropped as islands and reported — unless one is at least
+        lie inside it (eyes, teeth; small parts outside — a mannequin's finger segments — are kept); other
+        bodies are dropped as islands and reported — unless one is at least
         ``island_ratio`` as large, which raises ``GeometryError("... two separate bodies? ...")``.
         ``'all'`` keeps everything. Dropped points map to their nearest kept point in ``inverse_map``.
     min_points : fewer points (before or after cleaning) raise.

@@ -111,9 +111,9 @@ class RiggedTarget:
             data["rest_tails"] = self.rest_tails
         if self.rest_frames is not None:
             data["rest_frames"] = self.rest_frames
-        from .template import _atomic_savez
+        from ._io import atomic_savez
 
-        _atomic_savez(path, data)
+        atomic_savez(path, data)
         return path
 
     @classmethod

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from ._io import atomic_savez
 from .lbs import as_weights, normalize_weights, Poser
 from .skeleton import Skeleton, bone_frame_from_roll
 
@@ -153,7 +154,7 @@ class Template:
                     parents=self.parents, joints=self.skeleton.heads, tails=self.skeleton.tails,
                     frames=self.skeleton.frames, w_rows=W.row, w_cols=W.col, w_vals=W.data,
                     name=np.array(self.name), mirror=self.mirror if self.mirror is not None else np.zeros(0, np.int64))
-        _atomic_savez(path, data)
+        atomic_savez(path, data)
 
     @classmethod
     def load(cls, path) -> "Template":
@@ -215,34 +216,6 @@ def _parents_first_order(parents: np.ndarray) -> np.ndarray:
     if len(order) != B:
         raise ValueError("template: the parents do not form a tree (cycle or disconnected bones)")
     return np.array(order)
-
-
-def _atomic_savez(path: Path, data: dict) -> None:
-    from ._io import atomic_output
-
-    path = Path(path)
-    if path.suffix != ".npz":
-        raise ValueError(f"{path}: expected a .npz file name")
-    with atomic_output(path) as tmp:
-        _savez_fast(tmp, data)
-
-
-def _savez_fast(path, data: dict, level: int = 1) -> None:
-    """``np.savez_compressed`` at zlib level 1: a readable .npz, 3-4x faster to write than level 6, ~10% larger.
-    Large float64 arrays (coordinates: they hardly compress) are stored as they are, 4x faster again."""
-    import zipfile
-
-    from numpy.lib import format as npformat
-
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
-        for name, value in data.items():
-            a = np.asanyarray(value)
-            entry = f"{name}.npy"
-            if a.dtype == np.float64 and a.size >= 4096:
-                entry = zipfile.ZipInfo(entry)
-                entry.compress_type = zipfile.ZIP_STORED
-            with zf.open(entry, "w", force_zip64=True) as fh:
-                npformat.write_array(fh, a, allow_pickle=False)
 
 
 # ======================================================================================================

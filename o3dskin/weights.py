@@ -245,8 +245,6 @@ def _template_tree(template) -> cKDTree:
     return tree
 
 
-
-
 def _corr_bases(corr, nT: int, n: int):
     """The correspondence's own bases and C when it carries them (they may be computed lazily on access)."""
     try:
