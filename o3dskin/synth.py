@@ -1,6 +1,7 @@
 """Ground-truth target generator: posed MakeHuman bodies as meshes or scan-like point clouds, with their answers.
 
-Each case is a body of random MakeHuman macro shape, in a random natural pose (:mod:`o3dskin.posing`), turned
+Each case is a body of random MakeHuman macro shape (gender, age, muscle, weight, height, proportions and
+ethnic mix), in a random natural pose (:mod:`o3dskin.posing`), turned
 about the vertical axis and moved, delivered as one of three kinds:
 
 * ``same``      the template's own triangulation, posed;
@@ -26,7 +27,7 @@ import scipy.sparse as sp
 from .lbs import inverse_lbs, normalize_weights
 from .posing import STYLES, PoseSampler
 from .skeleton import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
-from .template import MACRO_PARAMS, MakeHumanModel, Template
+from .template import MACRO_PARAMS, RACE_PARAMS, MakeHumanModel, Template
 
 KINDS = ("same", "remeshed", "cloud")
 
@@ -112,12 +113,17 @@ def _write_ply(path: Path, points: np.ndarray, faces: np.ndarray) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 # sampling helpers
 # ----------------------------------------------------------------------------------------------------------------
-def sample_shape(rng: np.random.Generator, spread: float = 0.8) -> dict:
-    """Random adult macro parameters; ``spread`` in [0, 1] widens the range around the average body."""
+def sample_shape(rng: np.random.Generator, spread: float = 0.8, race_rng: np.random.Generator | None = None) -> dict:
+    """Random adult macro parameters; ``spread`` in [0, 1] widens the range around the average body.
+
+    The ethnic mix (african / asian / caucasian, normalised by the model) is drawn from ``race_rng`` when given,
+    else from ``rng`` after the other parameters."""
     lo, hi = 0.5 - 0.5 * spread, 0.5 + 0.5 * spread
-    p = {k: float(rng.uniform(lo, hi)) for k in MACRO_PARAMS}
+    p = {k: float(rng.uniform(lo, hi)) for k in MACRO_PARAMS if k not in RACE_PARAMS}
     p["gender"] = float(rng.uniform(0.0, 1.0))
     p["age"] = float(rng.uniform(0.5, 0.5 + 0.5 * spread))
+    r = race_rng if race_rng is not None else rng
+    p.update({k: float(r.uniform(0.0, 1.0)) for k in RACE_PARAMS})
     return p
 
 
@@ -284,8 +290,9 @@ class Generator:
         kind = kind or KINDS[int(index) % 3]
         if style is None:
             style = str(rng.choice(["apose", "relaxed", "raised", "action", "action", "contact", "walk"]))
-        shape = sample_shape(rng) if shape is None else dict(shape)
-        body = self.model.template(**shape)
+        shape = sample_shape(rng, race_rng=np.random.default_rng([self.seed, int(index), 1])) if shape is None \
+            else dict(shape)
+        body = self.model.template(with_shape_model=False, **shape)
         sampler = PoseSampler(body.skeleton)
         if style == "walk":
             walk = self.walk_poses(body.skeleton)

@@ -7,7 +7,8 @@ The embedded template is the MakeHuman hm08 ``body`` (13,380 vertices, 26,756 tr
 
 Joints are recomputed from the mesh exactly as MakeHuman does (joint-cube centres and vertex means), so
 :class:`MakeHumanModel` can build a rigged body of any macro shape (gender, age, muscle, weight, height,
-proportions) — the ground-truth generator uses it.
+proportions, ethnic mix) — the ground-truth generator uses it — and gives the default template its
+:class:`ShapeModel` (those morphs as whitened principal directions), which the correspondence fits.
 """
 from __future__ import annotations
 
@@ -31,6 +32,32 @@ BLENDER_TO_LIB = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
 
 
 @dataclass
+class ShapeModel:
+    """A linear body-shape model about a template's rest shape, whitened (each coefficient has a unit prior).
+
+    Attributes:
+        vertices: (n, 3, M) displacement of each rest vertex per unit coefficient.
+        joints: (B, 3, M) displacement of each rest joint (bone head) per unit coefficient.
+    """
+
+    vertices: np.ndarray
+    joints: np.ndarray
+
+    def __post_init__(self) -> None:
+        V = np.asarray(self.vertices, dtype=np.float64)
+        J = np.asarray(self.joints, dtype=np.float64)
+        if V.ndim != 3 or V.shape[1] != 3 or J.ndim != 3 or J.shape[1] != 3 or V.shape[2] != J.shape[2]:
+            raise ValueError(f"shape model: expected (n, 3, M) and (B, 3, M) arrays, got {V.shape} and {J.shape}")
+        if not (np.all(np.isfinite(V)) and np.all(np.isfinite(J))):
+            raise ValueError("shape model: contains NaN or infinite values")
+        self.vertices, self.joints = V, J
+
+    @property
+    def n_components(self) -> int:
+        return self.vertices.shape[2]
+
+
+@dataclass
 class Template:
     """A rigged template: rest surface, skeleton and linear-blend-skinning weights.
 
@@ -41,6 +68,8 @@ class Template:
         weights: (n, B) CSR, non-negative, rows sum to 1.
         name: a label (``"makehuman/game_engine"`` for the embedded one).
         mirror: (n,) index of each vertex's left/right mirror, or None if unknown.
+        shape_model: an optional :class:`ShapeModel` (the embedded body has MakeHuman's macro morphs): the
+            correspondence fits the target's body shape with it.
     """
 
     vertices: np.ndarray
@@ -49,6 +78,7 @@ class Template:
     weights: sp.csr_matrix
     name: str = "template"
     mirror: np.ndarray | None = None
+    shape_model: ShapeModel | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -69,6 +99,13 @@ class Template:
             if m.shape != (len(V),) or m.min() < 0 or m.max() >= len(V):
                 raise ValueError("template mirror: expected (n,) vertex indices")
             self.mirror = m
+        if self.shape_model is not None:
+            if not isinstance(self.shape_model, ShapeModel):
+                raise TypeError("template shape_model: expected an o3dskin.template.ShapeModel")
+            if (self.shape_model.vertices.shape[0] != len(V)
+                    or self.shape_model.joints.shape[0] != self.skeleton.n_bones):
+                raise ValueError(f"template shape_model: expected ({len(V)}, 3, M) vertex and "
+                                 f"({self.skeleton.n_bones}, 3, M) joint displacements")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -154,6 +191,8 @@ class Template:
                     parents=self.parents, joints=self.skeleton.heads, tails=self.skeleton.tails,
                     frames=self.skeleton.frames, w_rows=W.row, w_cols=W.col, w_vals=W.data,
                     name=np.array(self.name), mirror=self.mirror if self.mirror is not None else np.zeros(0, np.int64))
+        if self.shape_model is not None:
+            data.update(shape_vertices=self.shape_model.vertices, shape_joints=self.shape_model.joints)
         atomic_savez(path, data)
 
     @classmethod
@@ -169,7 +208,8 @@ class Template:
             W = sp.csr_matrix((d["w_vals"], (d["w_rows"], d["w_cols"])), shape=(n, B))
             skel = Skeleton(list(d["bone_names"]), d["parents"], d["joints"], d["tails"], d["frames"])
             mirror = d["mirror"] if len(d["mirror"]) else None
-            return cls(d["vertices"], d["faces"], skel, W, name=str(d["name"]), mirror=mirror)
+            sm = ShapeModel(d["shape_vertices"], d["shape_joints"]) if "shape_vertices" in d.files else None
+            return cls(d["vertices"], d["faces"], skel, W, name=str(d["name"]), mirror=mirror, shape_model=sm)
         except KeyError as e:
             raise ValueError(f"{path}: not an o3dskin template file (missing {e})") from None
         except (OSError, ValueError) as e:
@@ -229,35 +269,50 @@ def _makehuman_data() -> dict:
         return {k: d[k] for k in d.files}
 
 
-MACRO_PARAMS = ("gender", "age", "muscle", "weight", "height", "proportions")
+MACRO_PARAMS = ("gender", "age", "muscle", "weight", "height", "proportions", "african", "asian", "caucasian")
+RACE_PARAMS = ("african", "asian", "caucasian")
 
 
 def _macro_weights(names: np.ndarray, params: dict) -> np.ndarray:
     """MakeHuman macro-modifier weights (piecewise linear per variable, multiplied) for the shipped targets."""
-    g, a, m, w, h, p = (float(params[k]) for k in MACRO_PARAMS)
+    return _macro_weights_batch(names, np.array([[float(params.get(k, 1.0 if k in RACE_PARAMS else 0.5))
+                                                  for k in MACRO_PARAMS]]))[0]
+
+
+def _macro_weights_batch(names: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """:func:`_macro_weights` of many parameter rows ``P`` (N, len(MACRO_PARAMS)) at once: (N, targets)."""
+    P = np.asarray(P, dtype=np.float64).reshape(-1, len(MACRO_PARAMS))
+    g, a, m, w, h, p = P[:, :6].T
+    race = P[:, 6:9]
+    tot = race.sum(1, keepdims=True)
+    race = np.where(tot > 0, race / np.where(tot > 0, tot, 1.0), 1.0 / 3.0)
+    wr = dict(zip(RACE_PARAMS, race.T))
     wg = {"female": 1.0 - g, "male": g}
     t = (a - 0.5) / 0.5
     wa = {"young": 1.0 - t, "old": t}
 
     def tri(x, lo, mid, hi):
-        return {lo: max(0.0, 1.0 - 2.0 * x), mid: 1.0 - abs(2.0 * x - 1.0), hi: max(0.0, 2.0 * x - 1.0)}
+        return {lo: np.maximum(0.0, 1.0 - 2.0 * x), mid: 1.0 - np.abs(2.0 * x - 1.0), hi: np.maximum(0.0, 2.0 * x - 1.0)}
 
     wm = tri(m, "minmuscle", "averagemuscle", "maxmuscle")
     ww = tri(w, "minweight", "averageweight", "maxweight")
-    wh = {"minheight": max(0.0, 1.0 - 2.0 * h), "maxheight": max(0.0, 2.0 * h - 1.0)}
-    wp = {"uncommonproportions": max(0.0, 1.0 - 2.0 * p), "idealproportions": max(0.0, 2.0 * p - 1.0)}
-    out = np.zeros(len(names))
+    wh = {"minheight": np.maximum(0.0, 1.0 - 2.0 * h), "maxheight": np.maximum(0.0, 2.0 * h - 1.0)}
+    wp = {"uncommonproportions": np.maximum(0.0, 1.0 - 2.0 * p), "idealproportions": np.maximum(0.0, 2.0 * p - 1.0)}
+    out = np.zeros((len(P), len(names)))
     for i, full in enumerate(names):
         kind, _, rest = str(full).rpartition("/")
         parts = rest.split("-")
+        if parts[0] in wr:  # ethnic target: race x gender x age
+            out[:, i] = wr[parts[0]] * wg[parts[1]] * wa[parts[2]]
+            continue
         if kind == "":
             parts = parts[1:]  # drop "universal"
         gw = wg[parts[0]] * wa[parts[1]] * wm[parts[2]] * ww[parts[3]]
         if kind == "height":
-            gw *= wh[parts[4]]
+            gw = gw * wh[parts[4]]
         elif kind == "proportions":
-            gw *= wp[parts[4]]
-        out[i] = gw
+            gw = gw * wp[parts[4]]
+        out[:, i] = gw
     return out
 
 
@@ -265,7 +320,8 @@ class MakeHumanModel:
     """The embedded MakeHuman body as a shape model: ``MakeHumanModel("game_engine").template(weight=0.8)``.
 
     Macro parameters are in [0, 1] like MakeHuman's sliders: gender (0 female, 1 male), age (0.5 = 25 years,
-    1 = 90 years; adults only), muscle, weight, height, proportions (0.5 = average).
+    1 = 90 years; adults only), muscle, weight, height, proportions (0.5 = average), and the ethnic mix african,
+    asian, caucasian (normalised to sum 1; equal by default).
     """
 
     def __init__(self, rig: str = "game_engine"):
@@ -314,6 +370,34 @@ class MakeHumanModel:
         pts[:, 1] -= pts[: self.n, 1].min()
         return pts
 
+    def shape_model(self, n_samples: int = 4000, min_rms: float = 5e-4, seed: int = 0, **params) -> ShapeModel:
+        """The macro morphs as a whitened linear model about the body of ``params``: the principal directions of
+        the displacements of bodies drawn uniformly over the sliders' whole (adult) range, scaled by their spread
+        about this body; directions whose rms displacement is under ``min_rms`` metres are dropped."""
+        key = (n_samples, min_rms, seed, tuple(sorted(params.items())))
+        cache = self.__dict__.setdefault("_shape_models", {})
+        if key in cache:
+            return cache[key]
+        base = {k: 0.5 for k in MACRO_PARAMS}
+        base.update({k: float(v) for k, v in params.items()})
+        rng = np.random.default_rng(seed)
+        U = rng.random((n_samples, len(MACRO_PARAMS)))
+        U[:, MACRO_PARAMS.index("age")] = 0.5 + 0.5 * U[:, MACRO_PARAMS.index("age")]
+        W = _macro_weights_batch(self._shape_names, U)
+        beta = W @ self._shape_coeffs - _macro_weights(self._shape_names, base) @ self._shape_coeffs
+        # principal directions of the displacements themselves (not of the non-orthogonal coefficients), through
+        # the Gram matrix of the stored basis: G = L L^T, eigenvectors of L^T cov L
+        Bs = self._shape_basis
+        L = np.linalg.cholesky(Bs @ Bs.T + 1e-12 * np.eye(len(Bs)))
+        ev, vec = np.linalg.eigh(L.T @ (beta.T @ beta / n_samples) @ L)
+        ev, vec = ev[::-1].clip(0.0), vec[:, ::-1]
+        m = max(1, int(np.sum(np.sqrt(ev / (Bs.shape[1] // 3)) >= min_rms)))
+        D = (np.linalg.solve(L.T, vec[:, :m] * np.sqrt(ev[:m])).T @ Bs).reshape(m, -1, 3)  # (m, n + H, 3)
+        Dv = np.transpose(D[:, : self.n], (1, 2, 0))
+        Dj = np.transpose(np.einsum("bh,mhd->mbd", self.head_reg.toarray(), D), (1, 2, 0))
+        cache[key] = ShapeModel(Dv, Dj)
+        return cache[key]
+
     def skeleton_for(self, ext_points: np.ndarray) -> Skeleton:
         heads = self.head_reg @ ext_points
         tails = self.tail_reg @ ext_points
@@ -321,14 +405,16 @@ class MakeHumanModel:
         frames = C @ bone_frame_from_roll(heads @ C, tails @ C, self.roll)
         return Skeleton(self.names, self.parents, heads, tails, frames)
 
-    def template(self, **params) -> Template:
-        """A rigged template of the given body shape (defaults: the average body)."""
+    def template(self, with_shape_model: bool = True, **params) -> Template:
+        """A rigged template of the given body shape (defaults: the average body), with the macro morphs about it
+        as its :attr:`Template.shape_model` unless ``with_shape_model=False``."""
         pts = self.shape_points(**params)
         skel = self.skeleton_for(pts)
         label = "makehuman/" + self.rig
         if params:
             label += "(" + ",".join(f"{k}={float(v):g}" for k, v in sorted(params.items())) + ")"
-        return Template(pts[: self.n], self.faces, skel, self.weights, name=label, mirror=self.mirror)
+        return Template(pts[: self.n], self.faces, skel, self.weights, name=label, mirror=self.mirror,
+                        shape_model=self.shape_model(**params) if with_shape_model else None)
 
 
 def load_template(name: str = "makehuman", rig: str = "game_engine") -> Template:

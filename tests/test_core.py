@@ -145,6 +145,44 @@ def test_template_roundtrip(tmp_path, tpl):
     np.testing.assert_allclose(t2.skeleton.frames, tpl.skeleton.frames)
     assert abs(t2.weights - tpl.weights).max() < 1e-12
     np.testing.assert_array_equal(t2.mirror, tpl.mirror)
+    np.testing.assert_array_equal(t2.shape_model.vertices, tpl.shape_model.vertices)
+    np.testing.assert_array_equal(t2.shape_model.joints, tpl.shape_model.joints)
+
+
+def test_gender_age_and_ethnic_mix_shape_the_body():
+    """The ethnic x gender x age targets are shipped: without them a female and a male body differed by 0 mm."""
+    model = MakeHumanModel()
+    base = model.shape_points()[: model.n]
+
+    def rms(**p):
+        d = model.shape_points(**p)[: model.n] - base
+        d -= d.mean(0)
+        return float(np.sqrt(np.mean(np.sum(d ** 2, 1))))
+
+    assert rms(gender=0.0) > 0.02 and rms(gender=1.0) > 0.02
+    assert rms(age=1.0) > 0.01
+    assert rms(african=1.0, asian=0.0, caucasian=0.0) > 0.005
+    # only the mix counts: equal weights are the default body
+    assert rms(african=0.2, asian=0.2, caucasian=0.2) < 1e-9
+
+
+def test_shape_model_spans_makehuman_bodies():
+    """The template's whitened shape model holds MakeHuman's bodies: a body's displacement projected on it leaves
+    little, and the model's joints for those coefficients are that body's joints."""
+    model = MakeHumanModel()
+    tpl = model.template()
+    sm = tpl.shape_model
+    assert sm.n_components >= 8
+    A = sm.vertices.reshape(-1, sm.n_components)
+    for p in (dict(gender=0.1, weight=0.9, height=0.3), dict(gender=0.9, age=0.9, muscle=0.8, asian=1.0)):
+        body = model.template(with_shape_model=False, **p)
+        shift = np.array([0.0, body.vertices[:, 1].min() - tpl.vertices[:, 1].min(), 0.0])  # feet kept on y=0
+        d = body.vertices - tpl.vertices
+        b, *_ = np.linalg.lstsq(np.c_[A, np.tile(np.eye(3), (tpl.n_vertices, 1))], d.ravel(), rcond=None)
+        res = d.ravel() - np.c_[A, np.tile(np.eye(3), (tpl.n_vertices, 1))] @ b
+        assert np.sqrt(np.mean(res.reshape(-1, 3) ** 2) * 3) < 0.003, p
+        J = tpl.joints + sm.joints @ b[:-3] + b[-3:]
+        assert np.abs(J - body.joints).max() < 0.006, (p, np.abs(J - body.joints).max(), shift)
 
 
 def test_from_arrays_reorders_and_validates():

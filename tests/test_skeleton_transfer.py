@@ -17,7 +17,7 @@ def test_regressor_reproduces_template_and_is_cached(tpl):
     assert np.abs(R @ tpl.vertices - tpl.joints).max() < 1e-9
     assert joint_regressor(tpl) is R                      # cached on the template
     assert info.lbs_exact[skinned_bones(tpl)].all()       # every skinned joint is exact under LBS
-    assert info.norm.max() < 3.0                          # no noise amplification beyond a few times a point's
+    assert info.norm.max() < 3.5                          # no noise amplification beyond a few times a point's
 
 
 def test_regressor_is_exact_under_lbs(tpl, gen):

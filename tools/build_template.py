@@ -13,9 +13,9 @@ What it does (all CC0 material, see o3dskin/data/ATTRIBUTION.md):
   joints can be recomputed exactly for any body shape.
 * rigs ``game_engine``, ``cmu_mb``, ``mixamo``: bone names (parents-first), parents, roll, head/tail regressors,
   and the skinning weights (helper-vertex entries dropped, rows normalised).
-* body-shape deltas of the MakeHuman macro targets for adults (gender x age young/old x muscle x weight, plus their
-  height and proportions variants), over body vertices and anchors, compressed to a rank-60 SVD stored in 8 bits
-  (errors reported).
+* body-shape deltas of the MakeHuman macro targets for adults (the ethnic race x gender x age young/old targets,
+  the universal gender x age x muscle x weight ones, plus their height and proportions variants), over body
+  vertices and anchors, compressed to a rank-60 SVD stored in 8 bits (errors reported).
 * the left/right mirror map of the body vertices (``mesh_metadata/hm08.mirror``).
 """
 from __future__ import annotations
@@ -119,6 +119,12 @@ def macro_target_names() -> list[str]:
                         out.append(f"height/{g}-{a}-{m}-{w}-{h}")
                     for p in ("uncommonproportions", "idealproportions"):
                         out.append(f"proportions/{g}-{a}-{m}-{w}-{p}")
+    # the ethnic targets carry most of what makes a female or male, young or old body (the universal
+    # average-muscle average-weight targets are empty)
+    for race in ("african", "asian", "caucasian"):
+        for g in ("female", "male"):
+            for a in ("young", "old"):
+                out.append(f"{race}-{g}-{a}")
     return out
 
 
