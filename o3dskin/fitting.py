@@ -162,7 +162,8 @@ class LBSRegistration:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, weights: sp.csr_matrix, skeleton: Skeleton,
                  target: np.ndarray, target_normals: np.ndarray, shape_basis: np.ndarray | None = None,
                  shape_evals: np.ndarray | None = None, max_points: int = 6000, seed: int = 0,
-                 virtual: sp.spmatrix | None = None, joint_regressor: sp.spmatrix | None = None):
+                 virtual: sp.spmatrix | None = None, joint_regressor: sp.spmatrix | None = None,
+                 morph_basis: np.ndarray | None = None, morph_joints: np.ndarray | None = None):
         self.V = np.asarray(vertices, float)
         self.F = np.asarray(faces, np.int64)
         self.W = sp.csr_matrix(weights)
@@ -175,6 +176,9 @@ class LBSRegistration:
             self.W = sp.vstack([self.W, Rg @ self.W]).tocsr()
             if shape_basis is not None:
                 shape_basis = np.vstack([shape_basis, Rg @ shape_basis])
+            if morph_basis is not None:
+                mb = np.asarray(morph_basis, float)
+                morph_basis = np.concatenate([mb, (Rg @ mb.reshape(len(mb), -1)).reshape(-1, *mb.shape[1:])])
         self.skel = skeleton
         self.S = (self.W @ descendant_matrix(skeleton.parents)).tocsr()  # (n, B) subtree weights
         self.target_all = np.asarray(target, float)
@@ -192,6 +196,17 @@ class LBSRegistration:
                 raise ValueError(f"joint_regressor: expected shape ({skeleton.n_bones}, {self.ns}), got {Jr.shape}")
             self.JPhi = np.asarray(Jr @ shape_basis[: self.ns])
         self.c = None if shape_basis is None else np.zeros((shape_basis.shape[1], 3))
+        # a linear body-shape model (the template's own morphs, whitened: unit prior on each coefficient):
+        # displacement of point i = morph_basis[i] @ b, of joint q = morph_joints[q] @ b
+        self.Bm = None if morph_basis is None else np.asarray(morph_basis, float)
+        self.BmJ = None if morph_joints is None else np.asarray(morph_joints, float)
+        if self.Bm is not None:
+            M = self.Bm.shape[-1]
+            if self.Bm.shape != (len(self.V), 3, M):
+                raise ValueError(f"morph_basis: expected shape ({self.ns}, 3, M), got {np.shape(morph_basis)}")
+            if self.BmJ is None or self.BmJ.shape != (skeleton.n_bones, 3, M):
+                raise ValueError(f"morph_joints: expected shape ({skeleton.n_bones}, 3, {M})")
+        self.b = None if self.Bm is None else np.zeros(self.Bm.shape[-1])
         self._D = descendant_matrix(skeleton.parents)  # (B, B): row b sums omega over b and its ancestors
         # global scale about the origin, applied after posing: bodies differ in size far beyond what a
         # low-frequency shape displacement should absorb (posed point = scale * LBS(rest; pose, trans))
@@ -214,6 +229,7 @@ class LBSRegistration:
 
         other = copy.copy(self)
         other.c = None if self.c is None else self.c.copy()
+        other.b = None if self.b is None else self.b.copy()
         return other
 
     def resampled(self, max_points: int, seed: int) -> "LBSRegistration":
@@ -228,20 +244,27 @@ class LBSRegistration:
         return self._rest()[: self.ns]
 
     def _rest(self) -> np.ndarray:
-        if self.c is None:
+        if self.c is None and self.b is None:
             return self.V
         key = self._rest_key
-        if key is not None and key[0] is self.Phi and np.array_equal(key[1], self.c):
-            return key[2]
-        X = self.V + self.Phi @ self.c
-        self._rest_key = (self.Phi, self.c.copy(), X)
+        if (key is not None and key[0] is self.Phi and (self.c is None or np.array_equal(key[1], self.c))
+                and (self.b is None or np.array_equal(key[2], self.b))):
+            return key[3]
+        X = self.V if self.c is None else self.V + self.Phi @ self.c
+        if self.b is not None and np.any(self.b):
+            X = X + self.Bm @ self.b
+        self._rest_key = (self.Phi, None if self.c is None else self.c.copy(),
+                          None if self.b is None else self.b.copy(), X)
         return X
 
     def rest_joints(self) -> np.ndarray:
         """The rest joints of the (possibly shape-adapted) template."""
-        if self.c is None or self.JPhi is None:
-            return self.skel.heads
-        return self.skel.heads + self.JPhi @ self.c
+        J = self.skel.heads
+        if self.c is not None and self.JPhi is not None:
+            J = J + self.JPhi @ self.c
+        if self.b is not None and np.any(self.b):
+            J = J + self.BmJ @ self.b
+        return J
 
     def posed(self, Rw: np.ndarray, trans: np.ndarray):
         """(posed points, blended (n, 3, 4) transforms, (B, 4, 4) bone transforms) for world rotations ``Rw``.
@@ -296,7 +319,7 @@ class LBSRegistration:
 
     def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
              anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False,
-             shape_prior: float = 0.0):
+             shape_prior: float = 0.0, morph_prior: float = 0.0):
         """One Gauss-Newton step; returns updated (Rw, trans) and the rms residual.
 
         ``pairs=None``: point-to-plane on closest-point pairs (both directions) within ``max_dist`` whose normals
@@ -306,7 +329,9 @@ class LBSRegistration:
         ``anchor_weight`` times that of the surface terms: they keep the registration from sliding along limbs.
         ``solve_scale``: also update the global :attr:`scale`. ``shape_prior``: weight of a prior pulling the
         rest-shape displacement itself to zero (``lam_shape`` only damps its increments), so the global scale,
-        not an inflated shape, takes a body's size.
+        not an inflated shape, takes a body's size.  ``morph_prior > 0``: also solve the body-shape model's
+        coefficients (with or without the free-form displacement of ``solve_shape``), under a unit Gaussian prior
+        of that weight.
         """
         P, M, G = self.posed(Rw, trans)
 
@@ -347,6 +372,15 @@ class LBSRegistration:
                 u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3)  # (m, B, 3)
                 Jc = Jc + np.matmul(np.transpose(u * Sd[:, :, None], (0, 2, 1)), self.JPhi)  # (m, 3, k)
             cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
+        use_morph = morph_prior > 0 and self.Bm is not None
+        if use_morph:
+            if not (solve_shape and self.Phi is not None):
+                a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)
+            Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])
+            Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
+            u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3)
+            Jm = Jm + np.einsum("mba,bak->mk", u * Sd[:, :, None], self.BmJ)
+            cols.append(Jm)
         if solve_scale:
             cols.append(np.sum(P[vi] * nn, 1, keepdims=True) / s)
         J = np.hstack(cols)
@@ -366,6 +400,11 @@ class LBSRegistration:
             if shape_prior > 0:  # a prior on the displacement itself (not only on its increment): size is the
                 # global scale's, the shape takes only what the scale cannot explain
                 g[3 * B + 3: 3 * B + 3 + 3 * k] += shape_prior * scale * wk * self.c.T.ravel()
+        if use_morph:
+            o = 3 * B + 3 + (3 * self.Phi.shape[1] if solve_shape and self.Phi is not None else 0)
+            nm = self.Bm.shape[-1]
+            reg[o: o + nm] = morph_prior * scale
+            g[o: o + nm] += morph_prior * scale * self.b
         if solve_scale:
             reg[-1] = 1e-6 * scale
         A[np.diag_indices_from(A)] += reg
@@ -382,6 +421,8 @@ class LBSRegistration:
         if solve_shape and self.Phi is not None:
             k = self.Phi.shape[1]
             self.c = self.c + delta[3 * B + 3: 3 * B + 3 + 3 * k].reshape(3, k).T
+        if use_morph:
+            self.b = self.b + delta[o: o + nm]
         if solve_scale:
             self.scale = float(np.clip(s + delta[-1], 0.5 * s, 2.0 * s))
         rms = float(np.sqrt(np.average(r ** 2, weights=rw)))

@@ -76,3 +76,66 @@ def test_virtual_points_are_pair_only():
     assert reg2.rest_vertices().shape == tpl.vertices.shape
     np.testing.assert_allclose(reg2.V[-1], tpl.vertices.mean(0), atol=1e-12)
     assert reg2.tsel.max() < tpl.n_vertices  # never in closest-point pairs
+
+
+def test_morph_step_recovers_a_body_of_the_shape_model():
+    """The body-shape model's Jacobian (vertices and the joints they carry) is exact: Gauss-Newton on fixed pairs
+    recovers the coefficients of a posed body made with them, and its joints."""
+    tpl = load_template()
+    sm = tpl.shape_model
+    n = tpl.n_vertices
+    rng = np.random.default_rng(3)
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)),
+                          morph_basis=sm.vertices, morph_joints=sm.joints)
+    Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.3, size=(tpl.skeleton.n_bones, 3))))
+    trans = np.array([0.0, 0.1, 0.3])
+    b_true = rng.normal(size=sm.n_components)
+    reg.b[:] = b_true
+    target = reg.posed(Rw, trans)[0].copy()
+    joints_true = reg.rest_joints().copy()
+    assert np.abs(joints_true - tpl.joints).max() > 0.01  # the joints really move with the body shape
+    reg.b[:] = 0.0
+    ids = np.arange(n)
+    for _ in range(4):
+        Rw, trans, _ = reg.step(Rw, trans, 1.0, -1.0, lam_pose=1e-9, solve_shape=True, pairs=(ids, target),
+                                morph_prior=1e-12)
+    assert np.abs(reg.posed(Rw, trans)[0] - target).max() < 1e-4
+    np.testing.assert_allclose(reg.b, b_true, atol=1e-2)
+    assert np.abs(reg.rest_joints() - joints_true).max() < 1e-4
+
+
+def test_morph_prior_keeps_the_shape_at_the_template_without_data():
+    """With no say from the data (a target equal to the template), the prior holds every coefficient at zero, with
+    or without the free-form shape; without a prior weight the coefficients are left alone."""
+    tpl = load_template()
+    sm = tpl.shape_model
+    n = tpl.n_vertices
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)),
+                          morph_basis=sm.vertices, morph_joints=sm.joints)
+    Rw, trans = np.repeat(np.eye(3)[None], tpl.skeleton.n_bones, 0), np.zeros(3)
+    reg.b[:] = 0.5
+    ids = np.arange(0, n, 7)
+    for _ in range(3):
+        Rw, trans, _ = reg.step(Rw, trans, 1.0, -1.0, solve_shape=True, pairs=(ids, tpl.vertices[ids]),
+                                morph_prior=1e-6)
+    assert np.abs(reg.b).max() < 1e-3
+    reg.b[:] = 0.5
+    for _ in range(3):
+        Rw, trans, _ = reg.step(Rw, trans, 1.0, -1.0, pairs=(ids, tpl.vertices[ids]), morph_prior=1e-6)
+    assert np.abs(reg.b).max() < 1e-3
+    reg.b[:] = 0.5
+    reg.step(Rw, trans, 1.0, -1.0, solve_shape=True, pairs=(ids, tpl.vertices[ids]))
+    assert np.all(reg.b == 0.5)
+
+
+def test_morph_basis_shape_is_checked():
+    import pytest
+
+    tpl = load_template()
+    n = tpl.n_vertices
+    with pytest.raises(ValueError, match="morph_basis"):
+        LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)),
+                        morph_basis=np.zeros((n, 2, 4)), morph_joints=np.zeros((tpl.skeleton.n_bones, 3, 4)))
+    with pytest.raises(ValueError, match="morph_joints"):
+        LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)),
+                        morph_basis=np.zeros((n, 3, 4)), morph_joints=np.zeros((2, 3, 4)))
