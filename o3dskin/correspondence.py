@@ -104,6 +104,16 @@ def geodesic_tips(geo, n_points: int, n_tips: int = 5, seed: int = 0):
     return np.array(tips), np.array(fields)
 
 
+def settled_head(head_field: np.ndarray, feet_fields: np.ndarray, tip_fields: np.ndarray, reach: float = 0.15) -> int:
+    """The point of the head farthest (geodesically) from the feet, within ``reach`` x the largest tip-to-tip
+    distance of the head tip found: where farthest-point sampling lands on the head depends on the pose (with the
+    hands raised by it, the chin or a pocket of the face), the top of the head does not."""
+    T = np.where(np.isfinite(tip_fields), tip_fields, 0.0)
+    near = np.flatnonzero(head_field < reach * float(T.max()))
+    score = np.min(feet_fields[:, near], axis=0)
+    return int(near[np.argmax(np.where(np.isfinite(score), score, -np.inf))])
+
+
 def template_tips(template: Template) -> dict[str, int]:
     """Template vertex at each tip: the vertex farthest along the bone chain's end (head top, hands, feet)."""
     s = template.skeleton
@@ -393,11 +403,16 @@ _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is regi
 # (a uniformly inflated shape at a smaller scale fits as well) and the displacement drifts tangentially, which
 # slides the surface embedding; the hypotheses' registrations go without (their choice does not gain from it)
 _SHAPE_PRIOR_FINAL = 1e-3
+# the refinement also fits the template's own body-shape model (when it has one: the embedded body has
+# MakeHuman's macro morphs), each whitened coefficient under a unit Gaussian prior of this weight per unit of
+# surface-pair weight; the hypotheses' registrations go without (in them, alone or with the free-form shape, it
+# changed which labelling wins on as many targets for the better as for the worse)
+_MORPH_PRIOR = 1e-7
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
 
-_TEMPLATE_GEODESICS_VERSION = "1"
+_TEMPLATE_GEODESICS_VERSION = "2"
 
 
 def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
@@ -425,6 +440,9 @@ def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
     dd = np.linalg.norm(V[ext][None] - guess[:, None], axis=2)
     tip_idx = np.array([ext[np.argmin(dd[r])] if dd[r].min() < 0.15 else tips[TIP_ROLES[r]] for r in range(5)])
     fields = np.array([geo(i) for i in tip_idx])
+    # the head tip as the target side will settle it (the same rule on both)
+    tip_idx[0] = settled_head(fields[0], fields[3:5], fields[:, tip_idx])
+    fields[0] = geo(tip_idx[0])
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_savez(path, dict(tips=tip_idx, fields=fields))
@@ -630,6 +648,24 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     hyps = label_hypotheses(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["areas"], aS, n_keep=n_hypotheses,
                             sides=True)
     hyps += core_labellings(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["rootA"], rootAS, td["areas"], aS)
+    # each labelling's head settles on the top of the head (away from its feet); new points join the tips
+    heads: dict = {}
+    tipS, fieldsS = list(tipS), list(fieldsS)
+    for perm in hyps:
+        key = (int(perm[0]), int(perm[3]), int(perm[4]))
+        if key not in heads:
+            top = settled_head(fieldsS[key[0]], np.array([fieldsS[key[1]], fieldsS[key[2]]]),
+                               np.array(fieldsS)[:, np.array(tipS[:6])])
+            if top == tipS[key[0]]:
+                heads[key] = key[0]
+            elif top in tipS:
+                heads[key] = tipS.index(top)
+            else:
+                tipS.append(top)
+                fieldsS.append(geoS(top))
+                heads[key] = len(tipS) - 1
+        perm[0] = heads[key]
+    tipS, fieldsS = np.array(tipS), np.array(fieldsS)
     info["t_geodesics"] = time.perf_counter() - t0
     # ---- 2. ring pairs and a pose fit per labelling
     V = template.vertices
@@ -639,9 +675,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     K = SHAPE_K
     from .skeleton_transfer import joint_regressor
 
+    sm = template.shape_model
     reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
-                          joint_regressor=joint_regressor(template))
+                          joint_regressor=joint_regressor(template),
+                          morph_basis=None if sm is None else sm.vertices, morph_joints=None if sm is None else sm.joints)
 
     def fit(r, ids, tgt):
         """Similarity, then LBS pose + scale on fixed pairs (registration ``r``, a private copy); returns
@@ -779,7 +817,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine:
         for max_d, cmin in _REFINE:
             Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
-                                      solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL)
+                                      solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
+                                      morph_prior=_MORPH_PRIOR)
         info["registration_rms"] = rms
     poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
     posed_all, _, G = reg.posed(Rw, trans)
