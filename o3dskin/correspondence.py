@@ -408,6 +408,11 @@ _SHAPE_PRIOR_FINAL = 1e-3
 # surface-pair weight; the hypotheses' registrations go without (in them, alone or with the free-form shape, it
 # changed which labelling wins on as many targets for the better as for the worse)
 _MORPH_PRIOR = 1e-7
+# the facing test: the chosen labelling against its mirror, feet-swapped and hands-swapped relatives, each fitted
+# with a plausible body shape only (points of the target sample; how much better a relative must fit to win)
+_FACING_POINTS = 1000
+_FACING_KINDS = ("mirror", "feet", "hands")
+_FACING_MARGIN = 0.05
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -542,6 +547,37 @@ def _trimmed_centroids(R: sp.csr_matrix, X: np.ndarray, factor: float = 2.0) -> 
     ok = tot > 0
     out[ok] /= tot[ok, None]
     out[~ok] = c[~ok]
+    return out
+
+
+def _relatives(c: dict, cands: list, kinds=("mirror",)) -> list[dict]:
+    """Among ``cands``, the best-screened relative of labelling ``c`` of each kind: ``mirror`` (hands and feet
+    swapped: the body turned to face the other way), ``feet`` (feet swapped only), ``hands`` (hands swapped
+    only); same head, hands compared only where both labellings use them."""
+    def used(x):
+        return [int(x["perm"][q]) if np.any(x["roles"] == q) else -1 for q in range(5)]
+
+    def same(a, b):
+        return a < 0 or b < 0 or a == b
+
+    u = used(c)
+    out = []
+    for kind in kinds:
+        best = None
+        for o in cands:
+            v = used(o)
+            if o is c or v[0] != u[0]:
+                continue
+            swap_h, swap_f = kind in ("mirror", "hands"), kind in ("mirror", "feet")
+            hands_ok = (same(u[1], v[2]) and same(u[2], v[1]) and (u[1] >= 0 or u[2] >= 0)
+                        and (v[1] >= 0 or v[2] >= 0)) if swap_h else (same(u[1], v[1]) and same(u[2], v[2]))
+            feet_ok = (v[3] == u[4] and v[4] == u[3]) if swap_f else (v[3] == u[3] and v[4] == u[4])
+            if -1 in (u[3], u[4]) or not (hands_ok and feet_ok) or (swap_h and u[1] == u[2] == -1):
+                continue
+            if best is None or o["screen"] < best["screen"]:
+                best = o
+        if best is not None and all(best is not x for x in out):
+            out.append(best)
     return out
 
 
@@ -756,7 +792,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if key in seen:  # the same labelling once its unusable limbs are dropped
             continue
         seen.add(key)
-        cands.append(dict(f, h=h))
+        cands.append(dict(f, h=h, roles=roles))
         if progress:
             progress(h + 1, len(hyps) + max(1, n_registrations))
     info["t_pairs"] = time.perf_counter() - t0
@@ -807,6 +843,34 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best
+    # the facing test: the chosen labelling and its relatives (its mirror — the body turned to face the other
+    # way —, feet or hands swapped) fitted with a plausible human shape only (the template's body-shape model, no
+    # free-form displacement, which can reshape a back into a front or bend crossed legs onto straight ones); a
+    # body facing the wrong way fits worse
+    rel = _relatives(c, cands, _FACING_KINDS)
+    if rel and reg.b is not None and _FACING_MARGIN > 0:
+        face = reg.resampled(_FACING_POINTS, seed + 4)
+        fits = []
+        for cc in [c] + rel:
+            face.c[:] = 0.0
+            face.b[:] = 0.0
+            face.scale = cc["scale"]
+            R2, t2 = cc["Rw"], cc["trans"]
+            for max_d, cmin in schedule:
+                R2, t2, _ = face.step(R2, t2, max_d, cmin, anchors=(cc["ids"], cc["tgt"]),
+                                      anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
+            fits.append(face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2))
+        info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
+        k = int(np.argmin(fits[1:])) + 1
+        if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
+            c = rel[k - 1]
+            reg.c[:] = 0.0
+            reg.scale = c["scale"]
+            Rw, trans = c["Rw"], c["trans"]
+            for max_d, cmin in schedule:
+                Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
+                                        anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+            shape_c, scale = reg.c.copy(), reg.scale
     if refine and _REFINE_POINTS != _REG_POINTS:  # the final steps on a denser sample
         reg = reg.resampled(_REFINE_POINTS, seed + 3)
     reg.c[:] = shape_c

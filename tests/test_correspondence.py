@@ -163,3 +163,26 @@ def test_jointed_mannequin_parts(tpl):
         cor = correspond(tpl, sh, max_basis_points=mbp)
         e = _err(cor, tpl.vertices[np.minimum(sh.index_map, tpl.n_vertices - 1)])[inside]
         assert e.mean() < 0.02, f"max_basis_points {mbp}: mean {e.mean() * 100:.1f} cm"
+
+
+def test_relatives_of_a_labelling():
+    """The facing test's relatives: mirror (hands and feet swapped), feet swapped, hands swapped; a dropped hand
+    (-1) matches any, the head must agree."""
+    from o3dskin.correspondence import _relatives
+
+    def cand(perm, screen, dropped=()):
+        perm = np.array(perm)
+        roles = np.array([q for q in range(5) if TIP[q] not in dropped])
+        return dict(perm=perm, roles=roles, screen=screen, h=len(perm))
+
+    TIP = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
+    c = cand([0, 1, 2, 3, 4], 0.01)
+    mirror = cand([0, 2, 1, 4, 3], 0.02)
+    mirror_dropped = cand([0, 2, 5, 4, 3], 0.015, dropped=("hand_r",))  # its hand_r unused: still the mirror
+    feet = cand([0, 1, 2, 4, 3], 0.03)
+    hands = cand([0, 2, 1, 3, 4], 0.04)
+    other_head = cand([5, 2, 1, 4, 3], 0.001)
+    cands = [c, mirror, mirror_dropped, feet, hands, other_head]
+    rel = _relatives(c, cands, ("mirror", "feet", "hands"))
+    assert rel[0] is mirror_dropped and rel[1] is feet and rel[2] is hands
+    assert _relatives(c, [c, other_head], ("mirror",)) == []
