@@ -849,9 +849,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     # body facing the wrong way fits worse
     rel = _relatives(c, cands, _FACING_KINDS)
     if rel and reg.b is not None and _FACING_MARGIN > 0:
-        face = reg.resampled(_FACING_POINTS, seed + 4)
-        fits = []
-        for cc in [c] + rel:
+        face0 = reg.resampled(_FACING_POINTS, seed + 4)
+
+        def facing_fit(cc):
+            face = face0.copy()
             face.c[:] = 0.0
             face.b[:] = 0.0
             face.scale = cc["scale"]
@@ -859,7 +860,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             for max_d, cmin in schedule:
                 R2, t2, _ = face.step(R2, t2, max_d, cmin, anchors=(cc["ids"], cc["tgt"]),
                                       anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
-            fits.append(face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2))
+            return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
+
+        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+            fits = list(pool.map(facing_fit, [c] + rel))
         info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
         k = int(np.argmin(fits[1:])) + 1
         if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
