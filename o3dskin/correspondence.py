@@ -826,13 +826,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if len(cands) > 1 and cands[0]["screen"] < _CLEAR_WIN * cands[1]["screen"]:
         n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
     info["full_registrations"] = n_full
-    for j, c in enumerate(cands[:n_full]):
+
+    def full_fit(c):
+        """The full registration of labelling ``c`` (on ``reg``, whose shape and scale it resets)."""
         reg.c[:] = 0.0
         reg.scale = c["scale"]
         Rw, trans = c["Rw"], c["trans"]
         for max_d, cmin in schedule:
             Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
                                     anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+        return Rw, trans
+
+    for j, c in enumerate(cands[:n_full]):
+        Rw, trans = full_fit(c)
         res = reg.residual(Rw, trans)
         info[f"hypothesis_{c['h']}_residual"] = res
         # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
@@ -868,12 +874,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         k = int(np.argmin(fits[1:])) + 1
         if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
             c = rel[k - 1]
-            reg.c[:] = 0.0
-            reg.scale = c["scale"]
-            Rw, trans = c["Rw"], c["trans"]
-            for max_d, cmin in schedule:
-                Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                        anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+            Rw, trans = full_fit(c)
             shape_c, scale = reg.c.copy(), reg.scale
     if refine and _REFINE_POINTS != _REG_POINTS:  # the final steps on a denser sample
         reg = reg.resampled(_REFINE_POINTS, seed + 3)
