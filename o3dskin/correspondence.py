@@ -854,13 +854,14 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     # free-form displacement, which can reshape a back into a front or bend crossed legs onto straight ones); a
     # body facing the wrong way fits worse
     rel = _relatives(c, cands, _FACING_KINDS)
-    if rel and reg.b is not None and _FACING_MARGIN > 0:
+    if rel and _FACING_MARGIN > 0:  # (a template without a shape model: pose and scale only)
         face0 = reg.resampled(_FACING_POINTS, seed + 4)
 
         def facing_fit(cc):
             face = face0.copy()
             face.c[:] = 0.0
-            face.b[:] = 0.0
+            if face.b is not None:
+                face.b[:] = 0.0
             face.scale = cc["scale"]
             R2, t2 = cc["Rw"], cc["trans"]
             for max_d, cmin in schedule:

@@ -186,3 +186,18 @@ def test_relatives_of_a_labelling():
     rel = _relatives(c, cands, ("mirror", "feet", "hands"))
     assert rel[0] is mirror_dropped and rel[1] is feet and rel[2] is hands
     assert _relatives(c, [c, other_head], ("mirror",)) == []
+
+
+def test_facing_test_without_a_shape_model(tpl):
+    """A template of the user's own (no body-shape model) still gets the facing test, with pose and scale only:
+    on this remeshed action pose the feet-swapped labelling fits the surface better and wins without it
+    (measured 17.0 cm with the test off, 4.0 cm with it)."""
+    from o3dskin.template import Template
+
+    plain = Template(tpl.vertices, tpl.faces, tpl.skeleton, tpl.weights, name="plain", mirror=tpl.mirror)
+    c = Generator(0).case(9, kind="remeshed", style="action")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(plain, sh, seed=9)
+    assert "facing_test" in cor.info
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.06, f"mean {e.mean() * 100:.1f} cm"
