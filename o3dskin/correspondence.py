@@ -572,7 +572,7 @@ def _relatives(c: dict, cands: list, kinds=("mirror",)) -> list[dict]:
             hands_ok = (same(u[1], v[2]) and same(u[2], v[1]) and (u[1] >= 0 or u[2] >= 0)
                         and (v[1] >= 0 or v[2] >= 0)) if swap_h else (same(u[1], v[1]) and same(u[2], v[2]))
             feet_ok = (v[3] == u[4] and v[4] == u[3]) if swap_f else (v[3] == u[3] and v[4] == u[4])
-            if -1 in (u[3], u[4]) or not (hands_ok and feet_ok) or (swap_h and u[1] == u[2] == -1):
+            if u[3] == u[4] == -1 or not (hands_ok and feet_ok) or (swap_h and u[1] == u[2] == -1):
                 continue
             if best is None or o["screen"] < best["screen"]:
                 best = o

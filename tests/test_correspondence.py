@@ -186,6 +186,10 @@ def test_relatives_of_a_labelling():
     rel = _relatives(c, cands, ("mirror", "feet", "hands"))
     assert rel[0] is mirror_dropped and rel[1] is feet and rel[2] is hands
     assert _relatives(c, [c, other_head], ("mirror",)) == []
+    # one foot dropped (cut off by a hole): its relative has that tip on the other foot
+    one = cand([0, 1, 2, 9, 4], 0.01, dropped=("foot_l",))
+    other_side = cand([0, 1, 2, 4, 9], 0.02, dropped=("foot_r",))
+    assert _relatives(one, [one, other_side], ("feet",)) == [other_side]
 
 
 def test_facing_test_without_a_shape_model(tpl):
