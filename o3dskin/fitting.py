@@ -154,9 +154,10 @@ class LBSRegistration:
     """Gauss-Newton registration of a posed (and optionally deformed) template to target points.
 
     Unknowns: a small world rotation per bone (about its posed head) and the root translation; optional
-    low-frequency rest-shape displacement ``D = Phi c`` (``shape_basis``).  Residuals are point-to-plane,
-    both directions (target -> template and template -> target), pairs rejected beyond a distance or when
-    normals disagree.
+    low-frequency rest-shape displacement ``D = Phi c`` (``shape_basis``); optional body-shape model
+    coefficients ``b`` (``morph_basis`` (n, 3, M), ``morph_joints`` (B, 3, M): a plausible body, not any smooth
+    field).  Residuals are point-to-plane, both directions (target -> template and template -> target), pairs
+    rejected beyond a distance or when normals disagree.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, weights: sp.csr_matrix, skeleton: Skeleton,
@@ -203,7 +204,8 @@ class LBSRegistration:
         if self.Bm is not None:
             M = self.Bm.shape[-1]
             if self.Bm.shape != (len(self.V), 3, M):
-                raise ValueError(f"morph_basis: expected shape ({self.ns}, 3, M), got {np.shape(morph_basis)}")
+                raise ValueError(f"morph_basis: expected shape ({self.ns}, 3, M) (one row per vertex), got "
+                                 f"{np.shape(morph_basis)}")
             if self.BmJ is None or self.BmJ.shape != (skeleton.n_bones, 3, M):
                 raise ValueError(f"morph_joints: expected shape ({skeleton.n_bones}, 3, {M})")
         self.b = None if self.Bm is None else np.zeros(self.Bm.shape[-1])
