@@ -396,6 +396,9 @@ _ANCHOR_WEIGHT = 0.1  # weight of the ring anchors in the hypotheses' registrati
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
 _REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6)) + ((0.015, 0.6),) * 7  # (max pair distance, min cos)
 _LAM_SHAPE_FINAL = 1e-3
+# the refinement's damping of the bone rotations (the hypotheses' registrations use 1e-3): less lets the small
+# bones (fingers, toes, neck) follow the surface once the labelling is settled
+_LAM_POSE_FINAL = 1e-4
 _REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
 _REFINE_POINTS = 3000  # ... and for the final refinement
 _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
@@ -887,7 +890,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine:
         for max_d, cmin in _REFINE:
             Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
-                                      solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
+                                      lam_pose=_LAM_POSE_FINAL, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
                                       morph_prior=_MORPH_PRIOR)
         info["registration_rms"] = rms
     poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
