@@ -398,7 +398,7 @@ _REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6)) + ((0.015, 0.6),) * 7  # (max 
 _LAM_SHAPE_FINAL = 1e-3
 # the refinement's damping of the bone rotations (the hypotheses' registrations use 1e-3): less lets the small
 # bones (fingers, toes, neck) follow the surface once the labelling is settled
-_LAM_POSE_FINAL = 1e-4
+_LAM_POSE_FINAL = 3e-5
 _REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
 _REFINE_POINTS = 3000  # ... and for the final refinement
 _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
