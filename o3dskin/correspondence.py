@@ -104,12 +104,11 @@ def geodesic_tips(geo, n_points: int, n_tips: int = 5, seed: int = 0):
     return np.array(tips), np.array(fields)
 
 
-def settled_head(head_field: np.ndarray, feet_fields: np.ndarray, tip_fields: np.ndarray, reach: float = 0.15) -> int:
-    """The point of the head farthest (geodesically) from the feet, within ``reach`` x the largest tip-to-tip
-    distance of the head tip found: where farthest-point sampling lands on the head depends on the pose (with the
-    hands raised by it, the chin or a pocket of the face), the top of the head does not."""
-    T = np.where(np.isfinite(tip_fields), tip_fields, 0.0)
-    near = np.flatnonzero(head_field < reach * float(T.max()))
+def settled_head(head_field: np.ndarray, feet_fields: np.ndarray, extent: float, reach: float = 0.15) -> int:
+    """The point of the head farthest (geodesically) from the feet, within ``reach`` x ``extent`` (the largest
+    tip-to-tip distance) of the head tip found: where farthest-point sampling lands on the head depends on the
+    pose (with the hands raised by it, the chin or a pocket of the face), the top of the head does not."""
+    near = np.flatnonzero(head_field < reach * extent)
     score = np.min(feet_fields[:, near], axis=0)
     return int(near[np.argmax(np.where(np.isfinite(score), score, -np.inf))])
 
@@ -449,7 +448,7 @@ def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
     tip_idx = np.array([ext[np.argmin(dd[r])] if dd[r].min() < 0.15 else tips[TIP_ROLES[r]] for r in range(5)])
     fields = np.array([geo(i) for i in tip_idx])
     # the head tip as the target side will settle it (the same rule on both)
-    tip_idx[0] = settled_head(fields[0], fields[3:5], fields[:, tip_idx])
+    tip_idx[0] = settled_head(fields[0], fields[3:5], _tip_extent(fields[:, tip_idx]))
     fields[0] = geo(tip_idx[0])
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -457,6 +456,11 @@ def _template_geodesics(template: Template) -> tuple[np.ndarray, np.ndarray]:
     except OSError:  # a read-only cache folder only costs the time
         pass
     return tip_idx, fields
+
+
+def _tip_extent(tip_fields: np.ndarray) -> float:
+    """The largest finite tip-to-tip geodesic distance."""
+    return float(np.max(np.where(np.isfinite(tip_fields), tip_fields, 0.0)))
 
 
 def _template_data(template: Template):
@@ -689,12 +693,12 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     hyps += core_labellings(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["rootA"], rootAS, td["areas"], aS)
     # each labelling's head settles on the top of the head (away from its feet); new points join the tips
     heads: dict = {}
+    extent = _tip_extent(fieldsS[:, tipS])
     tipS, fieldsS = list(tipS), list(fieldsS)
     for perm in hyps:
         key = (int(perm[0]), int(perm[3]), int(perm[4]))
         if key not in heads:
-            top = settled_head(fieldsS[key[0]], np.array([fieldsS[key[1]], fieldsS[key[2]]]),
-                               np.array(fieldsS)[:, np.array(tipS[:6])])
+            top = settled_head(fieldsS[key[0]], np.array([fieldsS[key[1]], fieldsS[key[2]]]), extent)
             if top == tipS[key[0]]:
                 heads[key] = key[0]
             elif top in tipS:
@@ -857,7 +861,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     # free-form displacement, which can reshape a back into a front or bend crossed legs onto straight ones); a
     # body facing the wrong way fits worse
     rel = _relatives(c, cands, _FACING_KINDS)
-    if rel and _FACING_MARGIN > 0:  # (a template without a shape model: pose and scale only)
+    if rel:  # (a template without a shape model: pose and scale only)
         face0 = reg.resampled(_FACING_POINTS, seed + 4)
 
         def facing_fit(cc):

@@ -364,25 +364,24 @@ class LBSRegistration:
         pxn = _cross(P[vi], nn)
         Jrot = (Sd[:, :, None] * (pxn[:, None, :] - _cross(heads[None, :, :], nn[:, None, :]))).reshape(len(vi), 3 * B)
         cols = [Jrot, s * nn]
-        if solve_shape and self.Phi is not None:
-            a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = s R^T n
-            Ph = self.Phi[vi]
-            Jc = a[:, :, None] * Ph[:, None, :]  # (m, 3, k): the vertex's own displacement
-            if self.JPhi is not None:
-                # ... and the joints': translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a
-                Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3)  # (m, B, 3)
-                Jc = Jc + np.matmul(np.transpose(u * Sd[:, :, None], (0, 2, 1)), self.JPhi)  # (m, 3, k)
-            cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
+        use_free = solve_shape and self.Phi is not None
         use_morph = morph_prior > 0 and self.Bm is not None
+        if use_free or use_morph:
+            a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = s R^T n
+            uS = None
+            if use_morph or self.JPhi is not None:
+                # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
+                # (m, B, 3) sensitivity of each pair to the rest joints of the bones that move it
+                Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
+                uS = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3) * Sd[:, :, None]
+        if use_free:
+            Jc = a[:, :, None] * self.Phi[vi][:, None, :]  # (m, 3, k): the vertex's own displacement
+            if self.JPhi is not None:
+                Jc = Jc + np.matmul(np.transpose(uS, (0, 2, 1)), self.JPhi)  # ... and the joints' (m, 3, k)
+            cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
         if use_morph:
-            if not (solve_shape and self.Phi is not None):
-                a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)
-            Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])
-            Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-            u = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3)
-            Jm = Jm + np.einsum("mba,bak->mk", u * Sd[:, :, None], self.BmJ)
-            cols.append(Jm)
+            Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])  # (m, M): the vertex's own displacement ...
+            cols.append(Jm + uS.reshape(len(vi), -1) @ self.BmJ.reshape(3 * B, -1))  # ... and the joints'
         if solve_scale:
             cols.append(np.sum(P[vi] * nn, 1, keepdims=True) / s)
         J = np.hstack(cols)
@@ -394,7 +393,7 @@ class LBSRegistration:
         reg = np.zeros(J.shape[1])
         reg[: 3 * B] = lam_pose * scale
         reg[3 * B: 3 * B + 3] = 1e-6 * scale
-        if solve_shape and self.Phi is not None:
+        if use_free:
             k = self.Phi.shape[1]
             ev = self.evals if self.evals is not None else np.ones(k)
             wk = np.tile(1.0 + 10.0 * ev / max(ev[-1], 1e-12), 3)
@@ -403,7 +402,7 @@ class LBSRegistration:
                 # global scale's, the shape takes only what the scale cannot explain
                 g[3 * B + 3: 3 * B + 3 + 3 * k] += shape_prior * scale * wk * self.c.T.ravel()
         if use_morph:
-            o = 3 * B + 3 + (3 * self.Phi.shape[1] if solve_shape and self.Phi is not None else 0)
+            o = 3 * B + 3 + (3 * self.Phi.shape[1] if use_free else 0)
             nm = self.Bm.shape[-1]
             reg[o: o + nm] = morph_prior * scale
             g[o: o + nm] += morph_prior * scale * self.b
@@ -420,7 +419,7 @@ class LBSRegistration:
         newRw = axis_angle_to_matrix(Omega) @ Rw
         # the root turns about its posed head (which FK keeps at j0 + trans); the translation moves it
         trans = trans + delta[3 * B: 3 * B + 3]
-        if solve_shape and self.Phi is not None:
+        if use_free:
             k = self.Phi.shape[1]
             self.c = self.c + delta[3 * B + 3: 3 * B + 3 + 3 * k].reshape(3, k).T
         if use_morph:

@@ -324,6 +324,8 @@ class MakeHumanModel:
     asian, caucasian (normalised to sum 1; equal by default).
     """
 
+    _shape_models: dict = {}
+
     def __init__(self, rig: str = "game_engine"):
         if rig not in RIG_NAMES:
             raise ValueError(f"unknown rig {rig!r}; choose one of {', '.join(RIG_NAMES)}")
@@ -374,8 +376,8 @@ class MakeHumanModel:
         """The macro morphs as a whitened linear model about the body of ``params``: the principal directions of
         the displacements of bodies drawn uniformly over the sliders' whole (adult) range, scaled by their spread
         about this body; directions whose rms displacement is under ``min_rms`` metres are dropped."""
-        key = (n_samples, min_rms, seed, tuple(sorted(params.items())))
-        cache = self.__dict__.setdefault("_shape_models", {})
+        key = (self.rig, n_samples, min_rms, seed, tuple(sorted(params.items())))
+        cache = MakeHumanModel._shape_models  # shared by every model object: load_template() builds a new one
         if key in cache:
             return cache[key]
         base = {k: 0.5 for k in MACRO_PARAMS}
