@@ -403,12 +403,51 @@ def _one_line(e: BaseException) -> str:
     return msg or type(e).__name__
 
 
+def _import_open3d_deferring_dash() -> None:
+    """Import Open3D with its plotly viewer's Dash import deferred.
+
+    ``import open3d`` imports Dash (web-app framework of ``o3d.visualization.draw_plotly``) unconditionally:
+    ~0.25 s of a command's start-up, spent on a viewer no command uses. While Open3D imports, ``dash`` is a
+    stand-in whose three names (``html``, ``dcc``, ``Dash``, all Open3D takes) resolve to the real Dash on first
+    use; the stand-in is then removed, so any later ``import dash`` gets the real package.
+    """
+    if "open3d" in sys.modules or "dash" in sys.modules:
+        return
+    import importlib
+    import types
+
+    class _Deferred:
+        def __init__(self, name: str):
+            self._name = name
+
+        def _target(self):
+            return getattr(importlib.import_module("dash"), self._name)
+
+        def __getattr__(self, attr):
+            return getattr(self._target(), attr)
+
+        def __call__(self, *args, **kwargs):
+            return self._target()(*args, **kwargs)
+
+    stub = types.ModuleType("dash")
+    stub.html, stub.dcc, stub.Dash = _Deferred("html"), _Deferred("dcc"), _Deferred("Dash")
+    sys.modules["dash"] = stub
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        pass  # reported by the command that needs it
+    finally:
+        if sys.modules.get("dash") is stub:
+            del sys.modules["dash"]
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     if not getattr(a, "func", None):
         parser.print_help()
         return 2
+    _import_open3d_deferring_dash()
     if a.traceback:
         return int(a.func(a) or 0)
     try:

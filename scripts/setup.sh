@@ -34,6 +34,9 @@ if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install -q -e ".[$extras]"
   touch "$stamp"
 fi
+# byte-compile the package (an editable install does not, and PYTHONDONTWRITEBYTECODE stops Python from doing it
+# at import time): each command would otherwise recompile ~12k lines at start-up (~0.1-0.2 s)
+.venv/bin/python -m compileall -q o3dskin >/dev/null || true
 
 if [ $WANT_TEST = 1 ]; then
   # Khronos glTF validator (npm), used by the export tests through a small Node script.

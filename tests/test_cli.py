@@ -396,3 +396,25 @@ def test_demo_end_to_end(tmp_path):
     # measured 1.6 and 1.8 cm mean joint error on the demo's two targets (issue 5 asks <= 1.5 cm)
     _check_demo_output(p.stdout, tmp_path, max_joint_error_cm=3.5)
     assert dt < 240, f"the demo took {dt:.0f} s"
+
+
+def test_open3d_import_defers_dash():
+    """The CLI imports Open3D without Dash (its plotly viewer's web framework); the plotly viewer still works and
+    a later ``import dash`` gets the real package."""
+    code = (
+        "import sys\n"
+        "from o3dskin.cli import _import_open3d_deferring_dash as f\n"
+        "f()\n"
+        "assert 'open3d' in sys.modules and 'dash' not in sys.modules\n"
+        "import numpy as np, open3d as o3d\n"
+        "pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).random((20, 3))))\n"
+        "fig = o3d.visualization.get_plotly_fig([pc])\n"
+        "assert len(fig.data) == 1\n"
+        "import dash\n"
+        "dp = sys.modules['open3d.visualization.draw_plotly']\n"
+        "assert dp.html._target() is dash.html and hasattr(dash, 'Dash') and dash.__file__\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
