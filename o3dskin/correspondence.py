@@ -834,25 +834,29 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
     info["full_registrations"] = n_full
 
-    def full_fit(c):
-        """The full registration of labelling ``c`` (on ``reg``, whose shape and scale it resets)."""
-        reg.c[:] = 0.0
-        reg.scale = c["scale"]
+    def full_fit(c, r=None):
+        """The full registration of labelling ``c`` on ``r`` (default ``reg``), whose shape and scale it resets."""
+        r = reg if r is None else r
+        r.c[:] = 0.0
+        r.scale = c["scale"]
         Rw, trans = c["Rw"], c["trans"]
         for max_d, cmin in schedule:
-            Rw, trans, _ = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                    anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+            Rw, trans, _ = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
+                                  anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
         return Rw, trans
 
-    for j, c in enumerate(cands[:n_full]):
-        Rw, trans = full_fit(c)
-        res = reg.residual(Rw, trans)
+    # the best few at once, each on its own copy of the registration (two cores)
+    regs = [reg] + [reg.copy() for _ in cands[1:n_full]]
+    with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+        fulls = list(pool.map(full_fit, cands[:n_full], regs))
+    for j, (c, r, (Rw, trans)) in enumerate(zip(cands, regs, fulls)):
+        res = r.residual(Rw, trans)
         info[f"hypothesis_{c['h']}_residual"] = res
         # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
         # freedom a body facing backwards can be bent and reshaped onto a surface, the quick fit tells it better
         res += _ENERGY_WEIGHT * _pose_energy(skel, Rw) + c["screen"]
         if best is None or res < best[0]:
-            best = (res, c, Rw, trans, reg.c.copy(), reg.scale)
+            best = (res, c, Rw, trans, r.c.copy(), r.scale)
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best

@@ -347,7 +347,7 @@ class MakeHumanModel:
         self.mirror = d["mirror"].astype(np.int64)
         self._shape_names = d["shape/names"]
         self._shape_coeffs = d["shape/coeffs"].astype(np.float64)
-        self._shape_basis = d["shape/basis_q"].astype(np.float64) * d["shape/basis_scale"][:, None]
+        self._shape_basis = np.multiply(d["shape/basis_q"], d["shape/basis_scale"][:, None], dtype=np.float64)
 
     def shape_points(self, **params) -> np.ndarray:
         """Body vertices followed by joint anchors ((n + H), 3) for the given macro parameters."""
@@ -396,7 +396,7 @@ class MakeHumanModel:
         m = max(1, int(np.sum(np.sqrt(ev / (Bs.shape[1] // 3)) >= min_rms)))
         D = (np.linalg.solve(L.T, vec[:, :m] * np.sqrt(ev[:m])).T @ Bs).reshape(m, -1, 3)  # (m, n + H, 3)
         Dv = np.transpose(D[:, : self.n], (1, 2, 0))
-        Dj = np.transpose(np.einsum("bh,mhd->mbd", self.head_reg.toarray(), D), (1, 2, 0))
+        Dj = (self.head_reg @ np.transpose(D, (1, 2, 0)).reshape(D.shape[1], -1)).reshape(-1, 3, m)  # (B, 3, m)
         cache[key] = ShapeModel(Dv, Dj)
         return cache[key]
 
