@@ -969,7 +969,7 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         size[np.bincount(lab[used], minlength=ncomp) == 0] = 0.0  # unreferenced singletons
         unit = "area"
     else:
-        knn = _knn(W, 30 if len(W) <= 200_000 else 16)
+        knn = _knn(W, 16)  # 10 for the components, 16 for the tangent planes
         ncomp, lab, radius = point_cloud_components(W, knn=knn)
         report["component_radius"] = radius
         size = np.bincount(lab, minlength=ncomp).astype(np.float64)
@@ -1062,7 +1062,7 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         # neighbours of kept points, re-indexed (neighbours in dropped islands fall back to the point itself)
         nbr = new_of_slot[knn[1][kv]]
         nbr = np.where(nbr >= 0, nbr, np.arange(len(kv))[:, None])
-        # 16 nearest points for the tangent planes (the components needed the wider 30)
+        # 16 nearest points for the tangent planes
         N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr[:, :16])
     colors = s.colors[Worig[kv]] if s.colors is not None else None
 
