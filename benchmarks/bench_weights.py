@@ -121,7 +121,29 @@ def time_60k(template, seed: int, cache: Path | None, k: int) -> str:
     transfer_weights(template, sh, corr, "p2p")
     lines.append(f"p2p: {time.perf_counter() - t0:.3f} s")
     lines.append(f"correspond(): {corr.info.get('t_total', float('nan')):.1f} s (uncached run)")
+    lines.append(time_60k_poses(template, seed, cache))
     return "\n".join(lines)
+
+
+def time_60k_poses(template, seed: int, cache: Path | None, n: int = 6) -> str:
+    """The refined transfer on six 60k-point clouds, one per pose style (the end-to-end set of
+    ``bench_rig.py --time60k``), with the automatic map: the time per target, its rejected points, its error."""
+    gen = Generator(seed + 7)
+    rows, times = [], []
+    for i in range(n):
+        c = gen.case(i, kind="cloud", style=STYLES[i % len(STYLES)], n_points=60000)
+        sh = clean(as_shape(c.points))
+        corr = auto_correspondence(template, sh, i, cache)
+        transfer_weights(template, sh, corr, "refined", max_influences=4)  # template caches warm
+        t0 = time.perf_counter()
+        W, info = transfer_weights(template, sh, corr, "refined", return_info=True, max_influences=4)
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        e = weight_errors(W, c.weights[sh.index_map])
+        rows.append(f"  {c.style:8s} {sh.n_points} points: {dt:.3f} s, {100 * info['rejected'] / sh.n_points:.0f}% "
+                    f"rejected, MSE×100 mean {e['mse_mean'] * 100:.3f}")
+    return (f"refined (auto map) on {n} 60k-point clouds, one per pose style: median {np.median(times):.3f} s "
+            f"(max {np.max(times):.3f})\n" + "\n".join(rows))
 
 
 FIG_BONES = ("upperarm_l", "hand_l", "spine_02", "thigh_r", "calf_r")
