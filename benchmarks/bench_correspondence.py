@@ -4,6 +4,7 @@
     python benchmarks/bench_correspondence.py [--n 12] [--seed 0]
     python benchmarks/bench_correspondence.py --million      # one 1M-point cloud: time and peak memory
     python benchmarks/bench_correspondence.py --wide         # 36 more hard cases: other seeds, contact/action/walk
+    python benchmarks/bench_correspondence.py --sparse       # the main set's clouds with 3k and 8k points (sparse scans)
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
 styles cycled, self-contact and walk frames included). A point counts as flipped when its mapped template point
@@ -28,6 +29,8 @@ def main():
     ap.add_argument("--wide", action="store_true",
                     help="36 other hard cases instead: seeds 0-5 (other cases than the main set's), self-contact clouds of 20k and 40k points, "
                          "action and walk clouds, remeshed self-contact and action")
+    ap.add_argument("--sparse", action="store_true",
+                    help="the main set's --n point-cloud cases instead, sampled with 3000 and with 8000 points")
     a = ap.parse_args()
     tpl = load_template()
     if a.million:
@@ -37,6 +40,8 @@ def main():
         plan = [(seed, 10 * seed + j, kind, style, n, j) for seed in range(6) for j, (kind, style, n) in
                 enumerate([("cloud", "contact", 20000), ("cloud", "contact", 40000), ("cloud", "action", 30000),
                            ("remeshed", "contact", None), ("cloud", "walk", 25000), ("remeshed", "action", None)])]
+    elif a.sparse:
+        plan = [(a.seed, i, "cloud", styles[i % len(styles)], n, i) for n in (3000, 8000) for i in range(a.n)]
     else:
         plan = [(a.seed, i, kind, styles[i % len(styles)], None, i) for kind in ("same", "remeshed", "cloud")
                 for i in range(a.n)]
@@ -56,8 +61,10 @@ def main():
               f"flipped {np.mean(em < e):5.2f}  {dt:5.1f} s", flush=True)
     print("\n| kind | cases | mean error (cm) | median case error (cm) | flipped targets (>50% points) | time / case (s, median) |")
     print("|---|---|---|---|---|---|")
-    for kind in ("same", "remeshed", "cloud"):
-        r = [x for x in rows if x[0] == kind]
+    groups = [(f"cloud {n // 1000}k", lambda x, n=n: x[0] == "cloud" and x[2] == n) for n in (3000, 8000)] \
+        if a.sparse else [(k, lambda x, k=k: x[0] == k) for k in ("same", "remeshed", "cloud")]
+    for kind, sel in groups:
+        r = [x for x in rows if sel(x)]
         if not r:
             continue
         err = np.array([x[3] for x in r])
