@@ -170,9 +170,13 @@ def cmd_rig(a) -> int:
         raise CLIError("o3dskin.rig.rig() is not available in this version") from None
     bar = _progress("rig")
     t0 = time.perf_counter()
+    import warnings
+
     try:
-        r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar,
-                   skeleton_method=a.skeleton)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar,
+                       skeleton_method=a.skeleton)
     except ValueError as e:
         msg = _one_line(e)
         if "pass scale=" in msg:  # the units check: say it the command line's way
@@ -182,6 +186,12 @@ def cmd_rig(a) -> int:
     finally:
         bar.close()
     dt = time.perf_counter() - t0
+    for w in caught:  # o3dskin's own warnings as one line each; anything else as Python shows it
+        if issubclass(w.category, UserWarning):
+            msg = _one_line(w.message).replace("or pass landmarks", "or pass --landmarks")
+            print(f"o3dskin rig: warning: {target.name}: {msg}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     if out.suffix.lower() == ".npz":
         r.save(out)
     else:

@@ -30,6 +30,9 @@ from .fitting import LBSRegistration
 from .template import Template
 
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
+# mean confidence below which a correspondence is reported unreliable: the benchmark's maps score 0.79-0.93
+# where they are right, 0.07-0.54 where a target came out upside down or 8+ cm off on average
+RELIABLE_CONFIDENCE = 0.6
 
 
 class HeatGeodesics:
@@ -298,6 +301,17 @@ class Correspondence:
     _template: Template | None = field(default=None, repr=False)
     _target: object = field(default=None, repr=False)
     _bases: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def mean_confidence(self) -> float:
+        """Mean of :attr:`confidence` over the target's points."""
+        return float(np.mean(self.confidence)) if np.size(self.confidence) else 0.0
+
+    @property
+    def reliable(self) -> bool:
+        """False when the registered template explains the target poorly (:attr:`mean_confidence` below
+        :data:`RELIABLE_CONFIDENCE`): most often a wrongly labelled limb or a body mapped upside down."""
+        return self.mean_confidence >= RELIABLE_CONFIDENCE
 
     @property
     def basis_template(self):
@@ -917,6 +931,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     tpts = np.einsum("nk,nkd->nd", bary, V[Fm[tri]])
     p2p_full = Fm[tri, np.argmax(bary, 1)]
     info["scale"] = scale
+    info["mean_confidence"] = float(conf.mean())
     info["t_total"] = time.perf_counter() - t0
     out = Correspondence(C=None, p2p=p2p_full, template_tri=tri, template_bary=bary, confidence=conf, pose=poses,
                          trans=trans, template_points=tpts, info=info, adapted_vertices=rest_shape, scale=scale,

@@ -15,6 +15,7 @@ and ``template`` (its name).
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,11 @@ import scipy.sparse as sp
 
 from .lbs import Poser, as_weights
 from .skeleton import Skeleton, forward_kinematics
+
+class UnreliableCorrespondenceWarning(UserWarning):
+    """:func:`rig` found the automatic correspondence unreliable (see
+    :attr:`o3dskin.correspondence.Correspondence.reliable`); the rig is returned all the same."""
+
 
 REQUIRED_KEYS = ("bone_names", "parents", "weights", "joints", "rest_points", "rest_joints", "pose", "trans",
                  "template_points", "faces", "confidence")
@@ -182,9 +188,11 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     the lowest joint errors of the three in docs/benchmarks_rig.md, ~0.5 s on a 60k-point cloud), ``p2p`` (the
     regressor through the point-to-point map) or ``registration`` (the registered, body-adapted template's own
     joints: free, but they follow the template's smooth shape rather than the target's surface).
-    ``progress(stage_index, n_stages, name)`` is called between stages.
+    ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
+    registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`)
+    raises an :class:`UnreliableCorrespondenceWarning`; the rig is returned all the same.
     """
-    from .correspondence import correspond
+    from .correspondence import RELIABLE_CONFIDENCE, correspond
     from .geometry import as_shape, clean, load_geometry
     from .restpose import recover_rest_pose, scaled_rest_joints, unpose
     from .skeleton_transfer import transfer_skeleton
@@ -209,6 +217,11 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     shape = clean(raw)
     step(1)
     corr = correspond(tpl, shape, landmarks=landmarks, seed=seed)
+    if not corr.reliable:
+        warnings.warn(UnreliableCorrespondenceWarning(
+            f"the automatic correspondence looks unreliable (mean confidence {corr.mean_confidence:.2f} < "
+            f"{RELIABLE_CONFIDENCE}): a limb may be labelled wrong or the body mapped upside down; check the "
+            "result (o3dskin render / view) or pass landmarks"), stacklevel=2)
     step(2)
     W = transfer_weights(tpl, shape, corr, method=method)
     step(3)

@@ -418,3 +418,23 @@ def test_open3d_import_defers_dash():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_rig_warns_of_an_unreliable_map(capsys, files, tmp_path, monkeypatch, case_rig):
+    """rig() warnings reach the user as one stderr line each; the rig is still written."""
+    import warnings
+
+    from o3dskin.rig import UnreliableCorrespondenceWarning
+
+    def fake(target, template=None, **kw):
+        warnings.warn(UnreliableCorrespondenceWarning("the automatic correspondence looks unreliable (mean "
+                                                      "confidence 0.18 < 0.6): ... or pass landmarks"))
+        return case_rig[0]
+
+    monkeypatch.setattr(o3dskin.rig, "rig", fake, raising=False)
+    code, out, err = run(capsys, "rig", files / "target.ply", "-o", tmp_path / "r.npz")
+    assert code == 0, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("o3dskin rig: warning: target.ply: the automatic"), err
+    assert "--landmarks" in lines[0]
+    assert (tmp_path / "r.npz").exists()

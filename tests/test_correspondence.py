@@ -205,3 +205,29 @@ def test_facing_test_without_a_shape_model(tpl):
     assert "facing_test" in cor.info
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.06, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_reliability_flag_and_rig_warning(tpl, monkeypatch):
+    """A good map is reliable; one whose registered template explains the target poorly is flagged, and rig()
+    warns of it (returning the rig all the same)."""
+    import dataclasses
+
+    import o3dskin.correspondence as corr_mod
+    from o3dskin.rig import UnreliableCorrespondenceWarning, rig
+
+    sh = clean(as_shape(tpl.vertices, tpl.faces))
+    cor = correspond(tpl, sh)
+    assert cor.reliable and cor.mean_confidence > 0.9
+    assert cor.info["mean_confidence"] == pytest.approx(cor.mean_confidence)
+    bad = dataclasses.replace(cor, confidence=cor.confidence * 0.3)
+    assert not bad.reliable
+    real = corr_mod.correspond
+
+    def poor(*a, **k):
+        c = real(*a, **k)
+        return dataclasses.replace(c, confidence=c.confidence * 0.3)
+
+    monkeypatch.setattr(corr_mod, "correspond", poor)
+    with pytest.warns(UnreliableCorrespondenceWarning, match="unreliable"):
+        r = rig(sh, tpl)
+    assert r.n_points == sh.n_points
