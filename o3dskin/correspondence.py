@@ -427,6 +427,11 @@ _MORPH_PRIOR = 1e-7
 # the facing test: the chosen labelling against its mirror, feet-swapped and hands-swapped relatives, each fitted
 # with a plausible body shape only (points of the target sample; how much better a relative must fit to win)
 _FACING_POINTS = 1000
+# a chosen labelling whose refined registration explains the target this poorly (mean confidence; the benchmark's
+# right maps score >= 0.81) is compared with this many others (the runner-up, the facing test's relatives), each
+# registered and refined in full: the best explained target wins
+_SECOND_OPINION_BELOW = 0.75
+_SECOND_OPINIONS = 2
 _FACING_KINDS = ("mirror", "feet", "hands")
 _FACING_MARGIN = 0.05
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
@@ -902,39 +907,69 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             c = rel[k - 1]
             Rw, trans = full_fit(c)
             shape_c, scale = reg.c.copy(), reg.scale
-    if refine and _REFINE_POINTS != _REG_POINTS:  # the final steps on a denser sample
-        reg = reg.resampled(_REFINE_POINTS, seed + 3)
-    reg.c[:] = shape_c
-    reg.scale = scale
     tip_full = cKDTree(P).query(Ps[tipS[c["perm"]]])[1]
     info.update(hypothesis=c["h"], tips_target=tip_full.tolist(), t_map=time.perf_counter() - t0)
-    # ---- 4. refinement and embedding
-    if refine:
-        for max_d, cmin in _REFINE:
-            Rw, trans, rms = reg.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
-                                      lam_pose=_LAM_POSE_FINAL, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
-                                      morph_prior=_MORPH_PRIOR)
-        info["registration_rms"] = rms
-    poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
-    posed_all, _, G = reg.posed(Rw, trans)
-    posed = posed_all[:nv]
-    reg_joints = reg.scale * G[:, :3, 3]
-    rest_shape = reg.rest_vertices().copy()
-    q, tri, bary = closest_surface(posed, template.faces, P)
-    d = np.linalg.norm(q - P, axis=1)
-    Fm = template.faces
-    fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    cosn = np.sum(fn * nrm, 1)
     diag = np.linalg.norm(P.max(0) - P.min(0))
-    conf = np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(cosn, 0.0, 1.0)
+    Fm = template.faces
+
+    def finish(r0, Rw, trans, shape_c, scale):
+        """---- 4. refinement (on a denser sample) and embedding of the target on the template's surface."""
+        r = r0.resampled(_REFINE_POINTS, seed + 3) if refine and _REFINE_POINTS != _REG_POINTS else r0.copy()
+        r.c[:] = shape_c
+        r.scale = scale
+        rms = None
+        if refine:
+            for max_d, cmin in _REFINE:
+                Rw, trans, rms = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
+                                        lam_pose=_LAM_POSE_FINAL, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
+                                        morph_prior=_MORPH_PRIOR)
+        posed_all, _, G = r.posed(Rw, trans)
+        posed = posed_all[:nv]
+        q, tri, bary = closest_surface(posed, Fm, P)
+        d = np.linalg.norm(q - P, axis=1)
+        fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        conf = np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm, 1), 0.0, 1.0)
+        return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
+                    conf=conf, rest=r.rest_vertices().copy(), scale=r.scale)
+
+    fin = finish(reg, Rw, trans, shape_c, scale)
+    if float(fin["conf"].mean()) < _SECOND_OPINION_BELOW:
+        # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
+        # runner-up and the facing test's relatives get the same full registration and refinement; the best
+        # explained target wins
+        alts, seen_h = [], {c["h"]}
+        for x in cands[:n_full] + list(rel):
+            if x["h"] not in seen_h:
+                alts.append(x)
+                seen_h.add(x["h"])
+        alts = alts[:_SECOND_OPINIONS]
+
+        def second(x):
+            r2 = reg.copy()
+            R2, t2 = full_fit(x, r2)
+            return finish(r2, R2, t2, r2.c.copy(), r2.scale)
+
+        if alts:
+            with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+                others = list(pool.map(second, alts))
+            scores = [float(f["conf"].mean()) for f in [fin] + others]
+            info["second_opinion"] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
+            j = int(np.argmax(scores))
+            if j > 0:
+                c, fin = alts[j - 1], others[j - 1]
+                info["hypothesis"] = c["h"]
+    if fin["rms"] is not None:
+        info["registration_rms"] = fin["rms"]
+    Rw, trans, conf, tri, bary = fin["Rw"], fin["trans"], fin["conf"], fin["tri"], fin["bary"]
+    poses = matrix_to_axis_angle(relative_from_world(skel.parents, Rw))
     tpts = np.einsum("nk,nkd->nd", bary, V[Fm[tri]])
     p2p_full = Fm[tri, np.argmax(bary, 1)]
-    info["scale"] = scale
+    info["scale"] = fin["scale"]
     info["mean_confidence"] = float(conf.mean())
     info["t_total"] = time.perf_counter() - t0
     out = Correspondence(C=None, p2p=p2p_full, template_tri=tri, template_bary=bary, confidence=conf, pose=poses,
-                         trans=trans, template_points=tpts, info=info, adapted_vertices=rest_shape, scale=scale,
-                         registered_vertices=posed.copy(), registered_joints=reg_joints,
+                         trans=trans, template_points=tpts, info=info, adapted_vertices=fin["rest"],
+                         scale=fin["scale"], registered_vertices=fin["posed"].copy(), registered_joints=fin["joints"],
                          k=int(k), _template=template, _target=shape)
     return out

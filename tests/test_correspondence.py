@@ -231,3 +231,23 @@ def test_reliability_flag_and_rig_warning(tpl, monkeypatch):
     with pytest.warns(UnreliableCorrespondenceWarning, match="unreliable"):
         r = rig(sh, tpl)
     assert r.n_points == sh.n_points
+
+
+def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
+    """Below the second-opinion level other labellings are registered in full and the best explained target wins:
+    forced on a posed template copy, the right labelling must survive the comparison."""
+    import o3dskin.correspondence as corr_mod
+
+    rng = np.random.default_rng(4)
+    poses = PoseSampler(tpl.skeleton).sample(rng, "relaxed")
+    P = tpl.pose(poses, [0.1, 0.0, 0.2]).astype(np.float64)
+    sh = clean(as_shape(P, tpl.faces))
+    base = correspond(tpl, sh)
+    assert "second_opinion" not in base.info
+    monkeypatch.setattr(corr_mod, "_SECOND_OPINION_BELOW", 1.01)
+    cor = correspond(tpl, sh)
+    so = cor.info["second_opinion"]
+    n_alt = (len(so) - 1) // 2
+    assert n_alt >= 1 and cor.mean_confidence == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
+    e = _err(cor, tpl.vertices[sh.index_map])
+    assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
