@@ -427,10 +427,10 @@ _MORPH_PRIOR = 1e-7
 # the facing test: the chosen labelling against its mirror, feet-swapped and hands-swapped relatives, each fitted
 # with a plausible body shape only (points of the target sample; how much better a relative must fit to win)
 _FACING_POINTS = 1000
-# a chosen labelling whose refined registration explains the target this poorly (mean confidence; the benchmark's
-# right maps score >= 0.81) is compared with this many others (the runner-up, the facing test's relatives), each
-# registered and refined in full: the best explained target wins
-_SECOND_OPINION_BELOW = 0.75
+# a chosen labelling whose refined registration explains the target this poorly (mean confidence: the level at
+# which a map is reported unreliable) is compared with this many others (the runner-up, the facing test's
+# relatives), each registered and refined in full: the best explained target wins
+_SECOND_OPINION_BELOW = RELIABLE_CONFIDENCE
 _SECOND_OPINIONS = 2
 _FACING_KINDS = ("mirror", "feet", "hands")
 _FACING_MARGIN = 0.05
