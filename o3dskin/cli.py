@@ -12,6 +12,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 RIG_OUTPUTS = (".npz", ".glb")
@@ -170,8 +171,6 @@ def cmd_rig(a) -> int:
         raise CLIError("o3dskin.rig.rig() is not available in this version") from None
     bar = _progress("rig")
     t0 = time.perf_counter()
-    import warnings
-
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", UserWarning)

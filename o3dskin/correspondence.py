@@ -427,13 +427,13 @@ _MORPH_PRIOR = 1e-7
 # the facing test: the chosen labelling against its mirror, feet-swapped and hands-swapped relatives, each fitted
 # with a plausible body shape only (points of the target sample; how much better a relative must fit to win)
 _FACING_POINTS = 1000
+_FACING_KINDS = ("mirror", "feet", "hands")
+_FACING_MARGIN = 0.05
 # a chosen labelling whose refined registration explains the target this poorly (mean confidence: the level at
 # which a map is reported unreliable) is compared with this many others (the runner-up, the facing test's
 # relatives), each registered and refined in full: the best explained target wins
 _SECOND_OPINION_BELOW = RELIABLE_CONFIDENCE
 _SECOND_OPINIONS = 2
-_FACING_KINDS = ("mirror", "feet", "hands")
-_FACING_MARGIN = 0.05
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -907,8 +907,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             c = rel[k - 1]
             Rw, trans = full_fit(c)
             shape_c, scale = reg.c.copy(), reg.scale
-    tip_full = cKDTree(P).query(Ps[tipS[c["perm"]]])[1]
-    info.update(hypothesis=c["h"], tips_target=tip_full.tolist(), t_map=time.perf_counter() - t0)
+    info["t_map"] = time.perf_counter() - t0
     diag = np.linalg.norm(P.max(0) - P.min(0))
     Fm = template.faces
 
@@ -958,7 +957,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             j = int(np.argmax(scores))
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
-                info["hypothesis"] = c["h"]
+    info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())
     if fin["rms"] is not None:
         info["registration_rms"] = fin["rms"]
     Rw, trans, conf, tri, bary = fin["Rw"], fin["trans"], fin["conf"], fin["tri"], fin["bary"]

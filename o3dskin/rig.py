@@ -25,6 +25,7 @@ import scipy.sparse as sp
 from .lbs import Poser, as_weights
 from .skeleton import Skeleton, forward_kinematics
 
+
 class UnreliableCorrespondenceWarning(UserWarning):
     """:func:`rig` found the automatic correspondence unreliable (see
     :attr:`o3dskin.correspondence.Correspondence.reliable`); the rig is returned all the same."""
