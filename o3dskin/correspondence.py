@@ -12,9 +12,13 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
 3. a quick surface registration ranks the hypotheses (a mirrored labelling is a body facing backwards: it
    cannot fit), the best are registered in full (:class:`o3dskin.fitting.LBSRegistration`: pose, global
    scale, low-frequency rest-shape displacement with joints that follow it);
+   the winner meets its relatives (mirror, feet or hands swapped) in a facing test with a plausible body shape
+   only;
 4. every target point is embedded on the template's rest surface through the closest point of the registered
    template (triangle + barycentric), with a confidence; the functional map ``C`` is that point map's,
-   ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access.
+   ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access;
+5. second looks: labellings that dropped a hand (started hanging down) registered again with it kept, and a
+   poorly explained map's runner-ups; the best explained target (mean confidence) wins.
 """
 from __future__ import annotations
 
@@ -434,6 +438,8 @@ _FACING_MARGIN = 0.05
 # relatives), each registered and refined in full: the best explained target wins
 _SECOND_OPINION_BELOW = RELIABLE_CONFIDENCE
 _SECOND_OPINIONS = 2
+_HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
+_LOOK_POINTS = 4000  # ... judged on this many target points
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -638,6 +644,14 @@ def _arm_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
     return Rw
 
 
+def _arms_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
+    """:func:`_arm_down` for each hand among the ``dropped`` tip roles."""
+    for role in dropped:
+        if role.startswith("hand"):
+            Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
+    return Rw
+
+
 def _similarity(A: np.ndarray, B: np.ndarray):
     """Scale s, rotation R, translation t minimising ||s R a + t - b||^2 (Umeyama)."""
     from .fitting import kabsch
@@ -782,6 +796,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under): its
         # rings cannot fit; drop that limb (and the torso rings, whose limb mask it spoils) and fit again
+        kept = None
         for _ in range(0 if core else 2):
             med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
             present = [q for q in range(1, 5) if np.any(roles == q)]
@@ -790,15 +805,18 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
                 break
             keep = (roles != worst) & (roles != 5)
+            if kept is None and TIP_ROLES[worst].startswith("hand"):
+                # the labelling with this hand's rings kept, for a second look (a raised or bent arm whose hand
+                # merely fits worse than the rest)
+                kept = dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_arms_down(skel, Rw, dropped), trans=trans,
+                            scale=scale, hand_kept=TIP_ROLES[worst])
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             Rw, trans, scale, dist = fit(r, ids, tgt)
             dropped.append(TIP_ROLES[worst])
-        for role in dropped:
-            # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down
-            if role.startswith("hand"):
-                Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
+        # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down
+        Rw = _arms_down(skel, Rw, dropped)
         return dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=float(np.median(dist)),
-                    roles=roles, dist=dist, dropped=dropped)
+                    roles=roles, dist=dist, dropped=dropped, kept=kept)
 
     # the labellings are independent: two at a time on two cores (numpy and the KD-trees release the GIL)
     from concurrent.futures import ThreadPoolExecutor
@@ -911,6 +929,17 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     diag = np.linalg.norm(P.max(0) - P.min(0))
     Fm = template.faces
 
+    def explained(posed, idx):
+        """How well the posed template vertices ``posed`` explain each target point ``P[idx]``: near its surface
+        and facing the same way (1 on the surface, 0 far or facing away); with the closest triangles and their
+        barycentric coordinates."""
+        Q = P[idx]
+        q, tri, bary = closest_surface(posed, Fm, Q)
+        d = np.linalg.norm(q - Q, axis=1)
+        fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm[idx], 1), 0.0, 1.0), tri, bary
+
     def finish(r0, Rw, trans, shape_c, scale):
         """---- 4. refinement (on a denser sample) and embedding of the target on the template's surface."""
         r = r0.resampled(_REFINE_POINTS, seed + 3) if refine and _REFINE_POINTS != _REG_POINTS else r0.copy()
@@ -924,15 +953,47 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                         morph_prior=_MORPH_PRIOR)
         posed_all, _, G = r.posed(Rw, trans)
         posed = posed_all[:nv]
-        q, tri, bary = closest_surface(posed, Fm, P)
-        d = np.linalg.norm(q - P, axis=1)
-        fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
-        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-        conf = np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm, 1), 0.0, 1.0)
+        conf, tri, bary = explained(posed, slice(None))
         return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
                     conf=conf, rest=r.rest_vertices().copy(), scale=r.scale)
 
-    fin = finish(reg, Rw, trans, shape_c, scale)
+    # ---- 5. a second look at the arms: the chosen labelling and its facing relatives each with the hand they
+    # dropped kept (a raised or bent arm, not a hand at the thigh); each look gets the full registration while the
+    # choice is refined, and the one whose registered template explains the target best wins
+    sub = np.random.default_rng(seed + 5).choice(n, min(n, _LOOK_POINTS), replace=False)
+
+    looks = []
+    for x in [c] + list(rel):
+        if x.get("kept") is not None and all(x["kept"] is not y for y in looks):
+            looks.append(x["kept"])
+    looks = looks[:_HAND_LOOKS]
+
+    def look(x):
+        r2 = reg.copy()
+        R2, t2 = full_fit(x, r2)
+        return r2, R2, t2, float(explained(r2.posed(R2, t2)[0][:nv], sub)[0].mean())
+
+    if looks:
+        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+            fut = pool.submit(finish, reg, Rw, trans, shape_c, scale)
+            looked = list(pool.map(look, looks))
+            fin = fut.result()
+    else:
+        fin = finish(reg, Rw, trans, shape_c, scale)
+    if looks:
+        r1 = reg.copy()
+        r1.c[:] = shape_c
+        r1.scale = scale
+        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], sub)[0].mean())
+        qs = [lk[3] for lk in looked]
+        j = int(np.argmax(qs))
+        info["hand_looks"] = [round(v, 4) for v in [q0] + qs] + [int(x["h"]) for x in looks]
+        if qs[j] > q0:
+            r2, R2, t2, _ = looked[j]
+            f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
+            info["hand_looks"] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
+            if f2["conf"].mean() > fin["conf"].mean():
+                c, fin = looks[j], f2
     if float(fin["conf"].mean()) < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
         # runner-up and the facing test's relatives get the same full registration and refinement; the best
@@ -957,6 +1018,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             j = int(np.argmax(scores))
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
+    if c.get("hand_kept"):
+        info["hand_kept"] = c["hand_kept"]
     info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())
     if fin["rms"] is not None:
         info["registration_rms"] = fin["rms"]

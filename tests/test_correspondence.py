@@ -251,3 +251,16 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     assert n_alt >= 1 and cor.mean_confidence == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
     e = _err(cor, tpl.vertices[sh.index_map])
     assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_dropped_hand_looked_at_again(tpl):
+    """A raised arm whose hand fits its rings badly: the labelling drops that hand and starts the arm hanging
+    down; looked at again with the hand kept, the better explained map wins (5.9 cm without the second look)."""
+    c = Generator(0).case(2, kind="cloud", style="raised")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=2)
+    looks = cor.info["hand_looks"]
+    assert cor.info.get("hand_kept", "").startswith("hand")
+    assert cor.mean_confidence == pytest.approx(max(looks[-2:]), abs=1e-4)
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
