@@ -17,8 +17,9 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
 4. every target point is embedded on the template's rest surface through the closest point of the registered
    template (triangle + barycentric), with a confidence; the functional map ``C`` is that point map's,
    ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access;
-5. second looks: labellings that dropped a hand (started hanging down) registered again with it kept, and a
-   poorly explained map's runner-ups; the best explained target (mean confidence) wins.
+5. second looks: labellings that dropped a hand (started hanging down) registered again with it kept; a
+   poorly explained map's runner-ups; for a map that explains hardly anything, a labelling read off a
+   registration started from the principal axes alone. The best explained target (mean confidence) wins.
 """
 from __future__ import annotations
 
@@ -438,6 +439,7 @@ _FACING_MARGIN = 0.05
 # relatives), each registered and refined in full: the best explained target wins
 _SECOND_OPINION_BELOW = RELIABLE_CONFIDENCE
 _SECOND_OPINIONS = 2
+_RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
@@ -650,6 +652,39 @@ def _arms_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
         if role.startswith("hand"):
             Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
     return Rw
+
+
+def _axis_starts(V: np.ndarray, P: np.ndarray, skel) -> list:
+    """Registration starts of the template (rest vertices ``V``) on the target points ``P`` from their principal
+    axes alone: long axes matched either way, then the body turned about it four ways; each as (world rotations,
+    translation, scale) for :class:`o3dskin.fitting.LBSRegistration`."""
+    from .fitting import world_from_relative
+    from .skeleton import axis_angle_to_matrix, matrix_to_axis_angle
+
+    def axes(X):
+        mu = X.mean(0)
+        w, U = np.linalg.eigh(np.cov((X - mu).T))
+        o = np.argsort(w)[::-1]
+        return mu, U[:, o], np.sqrt(np.maximum(w[o], 1e-12))
+
+    mu_t, A_t, sd_t = axes(V)
+    mu_s, A_s, sd_s = axes(P)
+    s0 = float(sd_s[0] / sd_t[0])
+    j0 = skel.heads[0]
+    out = []
+    for up in (1.0, -1.0):
+        for k in range(4):
+            ca, sa = np.cos(np.pi / 2 * k), np.sin(np.pi / 2 * k)
+            B = np.stack([up * A_s[:, 0], ca * A_s[:, 1] + sa * A_s[:, 2], -sa * A_s[:, 1] + ca * A_s[:, 2]], 1)
+            if np.linalg.det(B) * np.linalg.det(A_t) < 0:
+                B[:, 2] *= -1.0
+            R = B @ A_t.T
+            poses = np.zeros((skel.n_bones, 3))
+            poses[0] = matrix_to_axis_angle(R)
+            Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
+            t = mu_s - s0 * R @ mu_t
+            out.append((Rw, t / s0 - j0 + R @ j0, s0))
+    return out
 
 
 def _similarity(A: np.ndarray, B: np.ndarray):
@@ -1018,6 +1053,39 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             j = int(np.argmax(scores))
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
+    if float(fin["conf"].mean()) < _RELABEL_BELOW:
+        # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
+        # head): the template is registered from the principal axes alone — long axis either way, facing four
+        # ways, the best screened —, its tips then label the target's, and that labelling gets the full pipeline;
+        # the best explained target wins
+        starts = [dict(h=200 + i, perm=c["perm"], ids=np.zeros(0, np.int64), tgt=np.zeros((0, 3)), Rw=Rw0,
+                       trans=t0_, scale=s0) for i, (Rw0, t0_, s0) in enumerate(_axis_starts(V, P, skel))]
+        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+            scr = [x[1] for x in pool.map(screen_one, starts)]
+        x = starts[int(np.argmin(scr))]
+        r3 = reg.copy()
+        R3, t3 = full_fit(x, r3)
+        from scipy.optimize import linear_sum_assignment
+
+        D = np.linalg.norm(r3.posed(R3, t3)[0][td["tips"]][:, None, :] - Ps[tipS][None, :, :], axis=2)
+        perm = np.asarray(linear_sum_assignment(D)[1], np.int64)
+        y = pair_fit((300, perm))
+        info["relabelled_tips"] = perm.tolist()
+
+        def second_full(z):
+            r4 = reg.copy()
+            R4, t4 = full_fit(z, r4)
+            return finish(r4, R4, t4, r4.c.copy(), r4.scale)
+
+        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+            fut = pool.submit(finish, r3, R3, t3, r3.c.copy(), r3.scale)
+            fy = second_full(y)
+            fx = fut.result()
+        scores = [float(f["conf"].mean()) for f in (fin, fx, fy)]
+        info["relabelled"] = [round(v, 4) for v in scores]
+        j = int(np.argmax(scores))
+        if j > 0:
+            c, fin = (x, fx) if j == 1 else (y, fy)
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]
     info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())

@@ -264,3 +264,15 @@ def test_dropped_hand_looked_at_again(tpl):
     assert cor.mean_confidence == pytest.approx(max(looks[-2:]), abs=1e-4)
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_mislabelled_tips_relabelled_from_the_axes(tpl):
+    """A sparse (8k points) self-contact scan whose every labelling comes out upside down (90 cm off, mean
+    confidence 0.2): registered from the principal axes alone, the template's tips label the target's afresh."""
+    c = Generator(0).case(10, kind="cloud", style="contact", n_points=8000)
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=10)
+    assert cor.info["relabelled"][0] < 0.35 and cor.mean_confidence == pytest.approx(max(cor.info["relabelled"]), abs=1e-4)
+    assert cor.reliable
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.08, f"mean {e.mean() * 100:.1f} cm"
