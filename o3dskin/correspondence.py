@@ -18,7 +18,7 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
    template (triangle + barycentric), with a confidence; the functional map ``C`` is that point map's,
    ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access;
 5. second looks: labellings that dropped a hand (started hanging down) registered again with it kept; a
-   poorly explained map's runner-ups; for a map that explains hardly anything, a labelling read off a
+   doubtfully explained map's runner-ups; for a map that explains hardly anything, a labelling read off a
    registration started from the principal axes alone. The best explained target (mean confidence) wins.
 """
 from __future__ import annotations
@@ -437,7 +437,8 @@ _FACING_MARGIN = 0.05
 # a chosen labelling whose refined registration explains the target this poorly (mean confidence: the level at
 # which a map is reported unreliable) is compared with this many others (the runner-up, the facing test's
 # relatives), each registered and refined in full: the best explained target wins
-_SECOND_OPINION_BELOW = RELIABLE_CONFIDENCE
+_SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
+_FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
 _SECOND_OPINIONS = 2
 _RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
@@ -1029,10 +1030,12 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             info["hand_looks"] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean():
                 c, fin = looks[j], f2
-    if float(fin["conf"].mean()) < _SECOND_OPINION_BELOW:
+    conf0 = float(fin["conf"].mean())
+    if conf0 < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
         # runner-up and the facing test's relatives get the same full registration and refinement; the best
-        # explained target wins
+        # explained target wins. A doubtful map (not a bad one): they are registered, and the one that explains
+        # the target better than the choice, if any, is refined and compared
         alts, seen_h = [], {c["h"]}
         for x in cands[:n_full] + list(rel):
             if x["h"] not in seen_h:
@@ -1045,7 +1048,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             R2, t2 = full_fit(x, r2)
             return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
-        if alts:
+        if alts and conf0 < _FULL_OPINION_BELOW:
             with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
                 others = list(pool.map(second, alts))
             scores = [float(f["conf"].mean()) for f in [fin] + others]
@@ -1053,6 +1056,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             j = int(np.argmax(scores))
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
+        elif alts:
+            with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+                looked = list(pool.map(look, alts))
+            q1 = float(explained(fin["posed"], sub)[0].mean())
+            qs = [lk[3] for lk in looked]
+            j = int(np.argmax(qs))
+            info["second_opinion"] = [round(v, 4) for v in [q1] + qs] + [int(x["h"]) for x in alts]
+            if qs[j] > q1:
+                r2, R2, t2, _ = looked[j]
+                f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
+                info["second_opinion"] += [round(conf0, 4), round(float(f2["conf"].mean()), 4)]
+                if f2["conf"].mean() > conf0:
+                    c, fin = alts[j], f2
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
         # head): the template is registered from the principal axes alone — long axis either way, facing four

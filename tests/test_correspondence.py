@@ -245,12 +245,31 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     base = correspond(tpl, sh)
     assert "second_opinion" not in base.info
     monkeypatch.setattr(corr_mod, "_SECOND_OPINION_BELOW", 1.01)
-    cor = correspond(tpl, sh)
+    monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 1.01)
+    cor = correspond(tpl, sh)  # every alternative refined in full
     so = cor.info["second_opinion"]
     n_alt = (len(so) - 1) // 2
     assert n_alt >= 1 and cor.mean_confidence == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
     e = _err(cor, tpl.vertices[sh.index_map])
     assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
+    monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 0.0)
+    quick = correspond(tpl, sh)  # a doubtful map: the alternatives registered, one refined only if it explains more
+    assert "second_opinion" in quick.info
+    assert quick.mean_confidence >= base.mean_confidence - 1e-9
+    assert _err(quick, tpl.vertices[sh.index_map]).mean() < 0.02
+
+
+def test_doubtful_map_not_left_facing_backwards(tpl):
+    """A remeshed walk frame with the feet together (both feet dropped, no facing relative): its first choice faces
+    backwards (36 cm off, mean confidence 0.69); the doubtful map's second opinion turns it round."""
+    c = Generator(7).case(5, kind="remeshed", style="walk")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh, seed=5)
+    gt = c.template_points[sh.index_map]
+    e = _err(cor, gt)
+    flipped = np.mean(np.linalg.norm(cor.template_points - gt * np.array([-1.0, 1.0, 1.0]), axis=1) < e)
+    assert "second_opinion" in cor.info
+    assert flipped < 0.3 and e.mean() < 0.12, f"mean {e.mean() * 100:.1f} cm, {flipped:.0%} flipped"
 
 
 def test_dropped_hand_looked_at_again(tpl):
