@@ -1009,6 +1009,20 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         R2, t2 = full_fit(x, r2)
         return r2, R2, t2, float(explained(r2.posed(R2, t2)[0][:nv], sub)[0].mean())
 
+    def better_look(q_ref, xs, looked, c, fin, key):
+        """Among the labellings ``xs`` (registered: ``looked``), the one that explains the target sample better
+        than ``q_ref``, refined; it replaces (``c``, ``fin``) if its mean confidence is higher."""
+        qs = [lk[3] for lk in looked]
+        j = int(np.argmax(qs))
+        info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
+        if qs[j] > q_ref:
+            r2, R2, t2, _ = looked[j]
+            f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
+            info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
+            if f2["conf"].mean() > fin["conf"].mean():
+                return xs[j], f2
+        return c, fin
+
     if looks:
         with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
             fut = pool.submit(finish, reg, Rw, trans, shape_c, scale)
@@ -1021,15 +1035,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r1.c[:] = shape_c
         r1.scale = scale
         q0 = float(explained(r1.posed(Rw, trans)[0][:nv], sub)[0].mean())
-        qs = [lk[3] for lk in looked]
-        j = int(np.argmax(qs))
-        info["hand_looks"] = [round(v, 4) for v in [q0] + qs] + [int(x["h"]) for x in looks]
-        if qs[j] > q0:
-            r2, R2, t2, _ = looked[j]
-            f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
-            info["hand_looks"] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
-            if f2["conf"].mean() > fin["conf"].mean():
-                c, fin = looks[j], f2
+        c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     conf0 = float(fin["conf"].mean())
     if conf0 < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
@@ -1059,16 +1065,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         elif alts:
             with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
                 looked = list(pool.map(look, alts))
-            q1 = float(explained(fin["posed"], sub)[0].mean())
-            qs = [lk[3] for lk in looked]
-            j = int(np.argmax(qs))
-            info["second_opinion"] = [round(v, 4) for v in [q1] + qs] + [int(x["h"]) for x in alts]
-            if qs[j] > q1:
-                r2, R2, t2, _ = looked[j]
-                f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
-                info["second_opinion"] += [round(conf0, 4), round(float(f2["conf"].mean()), 4)]
-                if f2["conf"].mean() > conf0:
-                    c, fin = alts[j], f2
+            c, fin = better_look(float(explained(fin["posed"], sub)[0].mean()), alts, looked, c, fin,
+                                 "second_opinion")
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
         # head): the template is registered from the principal axes alone — long axis either way, facing four
