@@ -186,7 +186,7 @@ def cmd_rig(a) -> int:
         bar.close()
     dt = time.perf_counter() - t0
     for w in caught:  # o3dskin's own warnings as one line each; anything else as Python shows it
-        if issubclass(w.category, UserWarning):
+        if w.category.__module__.split(".")[0] == "o3dskin":
             msg = _one_line(w.message).replace("or pass landmarks", "or pass --landmarks")
             print(f"o3dskin rig: warning: {target.name}: {msg}", file=sys.stderr)
         else:

@@ -434,9 +434,8 @@ _MORPH_PRIOR = 1e-7
 _FACING_POINTS = 1000
 _FACING_KINDS = ("mirror", "feet", "hands")
 _FACING_MARGIN = 0.05
-# a chosen labelling whose refined registration explains the target this poorly (mean confidence: the level at
-# which a map is reported unreliable) is compared with this many others (the runner-up, the facing test's
-# relatives), each registered and refined in full: the best explained target wins
+# a chosen labelling whose refined registration explains the target doubtfully (mean confidence) is compared with
+# a few others (the runner-up, the facing test's relatives): the best explained target wins
 _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
 _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
 _SECOND_OPINIONS = 2
@@ -1005,9 +1004,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     looks = looks[:_HAND_LOOKS]
 
     def look(x):
+        """Labelling ``x`` registered in full on a copy of ``reg``, with how well it explains the ``sub`` sample."""
         r2 = reg.copy()
         R2, t2 = full_fit(x, r2)
         return r2, R2, t2, float(explained(r2.posed(R2, t2)[0][:nv], sub)[0].mean())
+
+    def refined(x):
+        """Labelling ``x`` registered in full and refined (:func:`finish`)."""
+        r2, R2, t2, _ = look(x)
+        return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
     def better_look(q_ref, xs, looked, c, fin, key):
         """Among the labellings ``xs`` (registered: ``looked``), the one that explains the target sample better
@@ -1028,14 +1033,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             fut = pool.submit(finish, reg, Rw, trans, shape_c, scale)
             looked = list(pool.map(look, looks))
             fin = fut.result()
-    else:
-        fin = finish(reg, Rw, trans, shape_c, scale)
-    if looks:
         r1 = reg.copy()
         r1.c[:] = shape_c
         r1.scale = scale
         q0 = float(explained(r1.posed(Rw, trans)[0][:nv], sub)[0].mean())
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
+    else:
+        fin = finish(reg, Rw, trans, shape_c, scale)
     conf0 = float(fin["conf"].mean())
     if conf0 < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
@@ -1048,15 +1052,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 alts.append(x)
                 seen_h.add(x["h"])
         alts = alts[:_SECOND_OPINIONS]
-
-        def second(x):
-            r2 = reg.copy()
-            R2, t2 = full_fit(x, r2)
-            return finish(r2, R2, t2, r2.c.copy(), r2.scale)
-
         if alts and conf0 < _FULL_OPINION_BELOW:
             with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-                others = list(pool.map(second, alts))
+                others = list(pool.map(refined, alts))
             scores = [float(f["conf"].mean()) for f in [fin] + others]
             info["second_opinion"] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
             j = int(np.argmax(scores))
@@ -1065,8 +1063,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         elif alts:
             with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
                 looked = list(pool.map(look, alts))
-            c, fin = better_look(float(explained(fin["posed"], sub)[0].mean()), alts, looked, c, fin,
-                                 "second_opinion")
+            c, fin = better_look(float(fin["conf"][sub].mean()), alts, looked, c, fin, "second_opinion")
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
         # head): the template is registered from the principal axes alone — long axis either way, facing four
@@ -1085,15 +1082,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         perm = np.asarray(linear_sum_assignment(D)[1], np.int64)
         y = pair_fit((300, perm))
         info["relabelled_tips"] = perm.tolist()
-
-        def second_full(z):
-            r4 = reg.copy()
-            R4, t4 = full_fit(z, r4)
-            return finish(r4, R4, t4, r4.c.copy(), r4.scale)
-
         with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
             fut = pool.submit(finish, r3, R3, t3, r3.c.copy(), r3.scale)
-            fy = second_full(y)
+            fy = refined(y)
             fx = fut.result()
         scores = [float(f["conf"].mean()) for f in (fin, fx, fy)]
         info["relabelled"] = [round(v, 4) for v in scores]
