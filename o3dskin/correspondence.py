@@ -829,13 +829,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             dropped = ["hand_l", "hand_r"]
         Rw, trans, scale, dist = fit(r, ids, tgt)
-        # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under): its
-        # rings cannot fit; drop that limb (and the torso rings, whose limb mask it spoils) and fit again
+        # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under, a head
+        # fused with the hands raised onto it): its rings cannot fit; drop that limb (and the torso rings, whose
+        # limb mask it spoils) and fit again; the surface registration places it. The head only while three
+        # limbs keep their rings
         kept = None
         for _ in range(0 if core else 2):
             med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
             present = [q for q in range(1, 5) if np.any(roles == q)]
-            worst = max(present, key=lambda q: med[q])
+            worst = max(present + ([0] if np.any(roles == 0) and len(present) >= 3 else []), key=lambda q: med[q])
             others = [med[q] for q in range(5) if q != worst and np.any(roles == q)]
             if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
                 break

@@ -2,6 +2,7 @@
 issue's figure (1 cm on every kind) is tracked by benchmarks/bench_correspondence.py."""
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from o3dskin.correspondence import SheetGeodesics, correspond, orientation_score
 from o3dskin.geometry import as_shape, clean, vertex_normals
@@ -283,6 +284,23 @@ def test_dropped_hand_looked_at_again(tpl):
     assert cor.mean_confidence == pytest.approx(max(looks[-2:]), abs=1e-4)
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_misplaced_head_tip_dropped(tpl):
+    """Raised hands touching the head, fused with it by the remesh: the head is no extremity and the tip taken
+    for it lies on the chest; its rings fit 10x worse than the limbs', so the head is dropped like a hand and the
+    surface fit places it (19 cm off on the head without that, 3.8 cm overall)."""
+    c = Generator(0).case(2, kind="remeshed", style="raised")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh, seed=2)
+    assert any("head" in str(v) for k, v in cor.info.items() if k.endswith("_dropped"))
+    gt = c.template_points[sh.index_map]
+    e = _err(cor, gt)
+    bone = np.asarray(tpl.weights.argmax(1)).ravel()[cKDTree(tpl.vertices).query(gt)[1]]
+    head = np.isin(bone, [i for i, nm in enumerate(tpl.skeleton.names) if nm.startswith("head")])
+    assert head.sum() > 100
+    assert e[head].mean() < 0.02, f"head {e[head].mean() * 100:.1f} cm"
+    assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
 
 
 def test_mislabelled_tips_relabelled_from_the_axes(tpl):
