@@ -646,11 +646,36 @@ def _arm_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
     return Rw
 
 
-def _arms_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
-    """:func:`_arm_down` for each hand among the ``dropped`` tip roles."""
+def _leg_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
+    """World rotations with the ``side`` (+1 left, -1 right) thigh turned (smallest rotation, the whole leg with
+    it) to its rest direction in the frame of the lowest spine bone: a leg without pairs follows the pelvis,
+    which only the other leg and the spine place, and can be swung far out of any plausible pose."""
+    from .fitting import minimal_rotation
+    from .posing import bone_role, bone_side
+
+    leg = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "thigh" and bone_side(skel.heads[q, 0]) == side]
+    spine = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "spine"]
+    if not leg or not spine:
+        return Rw
+    q = leg[0]
+    rest = skel.tails[q] - skel.heads[q]
+    Q = minimal_rotation(Rw[q] @ rest, Rw[spine[0]] @ rest)
+    Rw = Rw.copy()
+    sub = skel.descendants(q)
+    Rw[sub] = Q[None] @ Rw[sub]
+    return Rw
+
+
+def _limbs_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
+    """:func:`_arm_down` for each hand among the ``dropped`` tip roles, :func:`_leg_down` for a foot dropped
+    alone (both feet dropped: the legs keep the pose they were fitted with, which measured better — on a walk
+    frame facing backwards, straightened legs fitted the target better than the right facing did)."""
+    feet = [role for role in dropped if role.startswith("foot")]
     for role in dropped:
         if role.startswith("hand"):
             Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
+    if len(feet) == 1:
+        Rw = _leg_down(skel, Rw, +1.0 if feet[0] == "foot_l" else -1.0)
     return Rw
 
 
@@ -845,13 +870,14 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if kept is None and TIP_ROLES[worst].startswith("hand"):
                 # the labelling with this hand's rings kept, for a second look (a raised or bent arm whose hand
                 # merely fits worse than the rest)
-                kept = dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_arms_down(skel, Rw, dropped), trans=trans,
+                kept = dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_limbs_down(skel, Rw, dropped), trans=trans,
                             scale=scale, hand_kept=TIP_ROLES[worst])
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             Rw, trans, scale, dist = fit(r, ids, tgt)
             dropped.append(TIP_ROLES[worst])
-        # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down
-        Rw = _arms_down(skel, Rw, dropped)
+        # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down; a
+        # leg without pairs (the other leg has them) starts straight below the spine
+        Rw = _limbs_down(skel, Rw, dropped)
         return dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=float(np.median(dist)),
                     roles=roles, dist=dist, dropped=dropped, kept=kept)
 

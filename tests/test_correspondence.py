@@ -295,12 +295,29 @@ def test_misplaced_head_tip_dropped(tpl):
     cor = correspond(tpl, sh, seed=2)
     assert any("head" in str(v) for k, v in cor.info.items() if k.endswith("_dropped"))
     gt = c.template_points[sh.index_map]
-    e = _err(cor, gt)
+    assert _region_err(tpl, cor, gt, ["head"]) < 0.02
+    assert _err(cor, gt).mean() < 0.02
+
+
+def _region_err(tpl, cor, gt, bones):
+    """Mean error of the target points whose true template point is skinned mostly to one of ``bones``."""
     bone = np.asarray(tpl.weights.argmax(1)).ravel()[cKDTree(tpl.vertices).query(gt)[1]]
-    head = np.isin(bone, [i for i, nm in enumerate(tpl.skeleton.names) if nm.startswith("head")])
-    assert head.sum() > 100
-    assert e[head].mean() < 0.02, f"head {e[head].mean() * 100:.1f} cm"
-    assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
+    m = np.isin(bone, [tpl.skeleton.names.index(b) for b in bones])
+    assert m.sum() > 100
+    return float(_err(cor, gt)[m].mean())
+
+
+def test_leg_without_pairs_starts_below_the_spine(tpl):
+    """A walk frame with the feet together: the right foot is no extremity and its leg has no pairs; the left
+    leg and the spine place the pelvis, tilted, and the right leg followed it far out sideways (thigh 17.5 cm
+    off, 7.2 cm overall) until started straight below the spine."""
+    c = Generator(7).case(11, kind="remeshed", style="walk")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh, seed=11)
+    assert cor.info[f"hypothesis_{cor.info['hypothesis']}_dropped"] == "foot_r"
+    gt = c.template_points[sh.index_map]
+    assert _region_err(tpl, cor, gt, ["thigh_r"]) < 0.05
+    assert _err(cor, gt).mean() < 0.06
 
 
 def test_mislabelled_tips_relabelled_from_the_axes(tpl):
