@@ -623,9 +623,10 @@ def _pose_energy(skel, Rw: np.ndarray) -> float:
     return float(np.sum(matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:] ** 2))
 
 
-def _arm_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
+def _arm_down(skel, Rw: np.ndarray, side: float, chest: bool = False) -> np.ndarray:
     """World rotations with the ``side`` (+1 left, -1 right) upper arm turned (smallest rotation, the whole
-    arm with it) to hang along the pelvis' down direction."""
+    arm with it) to hang along the pelvis' down direction (``chest``: the chest's, the bone that carries the
+    shoulders)."""
     from .fitting import minimal_rotation
     from .posing import bone_role, bone_side
 
@@ -634,9 +635,10 @@ def _arm_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
     if not arm:
         return Rw
     q = arm[0]
-    down = Rw[pelvis[0] if pelvis else 0] @ np.array([0.0, -1.0, 0.0])
+    ref = skel.parents[skel.parents[q]] if chest and skel.parents[q] >= 0 else (pelvis[0] if pelvis else 0)
+    down = Rw[ref] @ np.array([0.0, -1.0, 0.0])
     # hang slightly outwards, clear of the hip
-    out = Rw[pelvis[0] if pelvis else 0] @ np.array([side, 0.0, 0.0])
+    out = Rw[ref] @ np.array([side, 0.0, 0.0])
     target = down + 0.15 * out
     cur = Rw[q] @ (skel.tails[q] - skel.heads[q])
     Q = minimal_rotation(cur, target)
@@ -668,12 +670,15 @@ def _leg_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
 
 def _limbs_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
     """:func:`_arm_down` for each hand among the ``dropped`` tip roles, :func:`_leg_down` for a foot dropped
-    alone (both feet dropped: the legs keep the pose they were fitted with, which measured better — on a walk
-    frame facing backwards, straightened legs fitted the target better than the right facing did)."""
+    alone.  A limb without pairs follows its parent's frame, placed well only by what still has pairs: a hand
+    dropped alone hangs from the chest (the other arm and the head place it), both hands from the pelvis (the
+    chest's twist is then free); a foot dropped alone starts below the spine, both feet keep the pose they
+    were fitted with (which measured better: on a walk frame facing backwards straightened legs fitted the
+    target better than the right facing did)."""
     feet = [role for role in dropped if role.startswith("foot")]
-    for role in dropped:
-        if role.startswith("hand"):
-            Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0)
+    hands = [role for role in dropped if role.startswith("hand")]
+    for role in hands:
+        Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0, chest=len(hands) == 1)
     if len(feet) == 1:
         Rw = _leg_down(skel, Rw, +1.0 if feet[0] == "foot_l" else -1.0)
     return Rw
