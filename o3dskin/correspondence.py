@@ -668,17 +668,30 @@ def _leg_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
     return Rw
 
 
+_CHEST_TURN_MAX = np.radians(45.0)  # chest vs pelvis rotation beyond which the chest frame is not trusted
+
+
 def _limbs_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
     """:func:`_arm_down` for each hand among the ``dropped`` tip roles, :func:`_leg_down` for a foot dropped
-    alone.  A limb without pairs follows its parent's frame, placed well only by what still has pairs: a hand
-    dropped alone hangs from the chest (the other arm and the head place it), both hands from the pelvis (the
-    chest's twist is then free); a foot dropped alone starts below the spine, both feet keep the pose they
-    were fitted with (which measured better: on a walk frame facing backwards straightened legs fitted the
-    target better than the right facing did)."""
+    alone.  A limb without pairs follows its parent's frame, placed well only by what still has pairs: the
+    arms hang from the chest (the bone carrying the shoulders), unless both hands were dropped and the chest is
+    turned from the pelvis further than a spine turns (its twist is then free: on an action pose the upper
+    body came out backwards), then from the pelvis; a foot dropped alone starts below the spine, both feet keep
+    the pose they were fitted with (which measured better: on a walk frame facing backwards straightened legs
+    fitted the target better than the right facing did)."""
+    from .posing import bone_role
+
     feet = [role for role in dropped if role.startswith("foot")]
     hands = [role for role in dropped if role.startswith("hand")]
+    chest = len(hands) == 1
+    if len(hands) == 2:
+        pelvis = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "pelvis"]
+        spine = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "spine"]
+        if pelvis and spine:
+            Rr = Rw[pelvis[0]].T @ Rw[spine[-1]]
+            chest = float(np.arccos(np.clip((np.trace(Rr) - 1.0) / 2.0, -1.0, 1.0))) < _CHEST_TURN_MAX
     for role in hands:
-        Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0, chest=len(hands) == 1)
+        Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0, chest=chest)
     if len(feet) == 1:
         Rw = _leg_down(skel, Rw, +1.0 if feet[0] == "foot_l" else -1.0)
     return Rw

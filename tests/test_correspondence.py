@@ -321,20 +321,24 @@ def test_leg_without_pairs_starts_below_the_spine(tpl):
 
 
 def test_limbs_without_pairs_follow_the_frame_that_is_placed(tpl):
-    """A dropped hand hangs from the chest when the other arm is placed, from the pelvis when both hands are
-    dropped; a leg whose foot was dropped alone points along its rest direction in the lowest spine bone's
-    frame, and both legs keep their pose when both feet are dropped."""
+    """Dropped hands hang from the chest, from the pelvis when both are dropped and the chest is turned from
+    the pelvis further than a spine turns; a leg whose foot was dropped alone points along its rest direction
+    in the lowest spine bone's frame, and both legs keep their pose when both feet are dropped."""
     from o3dskin.correspondence import _limbs_down
     from o3dskin.fitting import world_from_relative
     from o3dskin.skeleton import axis_angle_to_matrix
 
     sk = tpl.skeleton
-    q = {nm: sk.names.index(nm) for nm in ("pelvis", "spine_01", "spine_03", "upperarm_l", "thigh_r", "thigh_l")}
-    poses = np.zeros((sk.n_bones, 3))
-    poses[q["pelvis"]] = [0.0, 0.0, 0.7]  # the pelvis tilted 40 degrees, the spine tilted back upright
-    poses[q["spine_01"]] = [0.0, 0.0, -0.7]
-    poses[q["thigh_l"]] = [0.3, 0.0, 0.0]
-    Rw = world_from_relative(sk.parents, axis_angle_to_matrix(poses))
+    q = {nm: sk.names.index(nm) for nm in ("pelvis", "spine_01", "spine_02", "spine_03", "upperarm_l", "thigh_r",
+                                           "thigh_l")}
+
+    def world(twist=0.0):
+        poses = np.zeros((sk.n_bones, 3))
+        poses[q["pelvis"]] = [0.0, 0.0, 0.5]  # the pelvis tilted 29 degrees, the spine tilted back upright
+        poses[q["spine_01"]] = [0.0, 0.0, -0.5]
+        poses[q["spine_02"]] = [0.0, twist, 0.0]
+        poses[q["thigh_l"]] = [0.3, 0.0, 0.0]
+        return world_from_relative(sk.parents, axis_angle_to_matrix(poses))
 
     def direction(R, b):
         d = R[b] @ (sk.tails[b] - sk.heads[b])
@@ -344,9 +348,13 @@ def test_limbs_without_pairs_follow_the_frame_that_is_placed(tpl):
         d = R[b] @ np.array([0.0, -1.0, 0.0]) + 0.15 * (R[b] @ np.array([side, 0.0, 0.0]))
         return d / np.linalg.norm(d)
 
-    arm = q["upperarm_l"]
-    assert direction(_limbs_down(sk, Rw, ["hand_l"]), arm) @ down(Rw, q["spine_03"], 1.0) > 0.999
-    assert direction(_limbs_down(sk, Rw, ["hand_l", "hand_r"]), arm) @ down(Rw, q["pelvis"], 1.0) > 0.999
+    arm, chest, pelvis = q["upperarm_l"], q["spine_03"], q["pelvis"]
+    Rw, Rt = world(), world(twist=1.0)
+    assert down(Rw, chest, 1.0) @ down(Rw, pelvis, 1.0) < 0.95  # the two frames disagree
+    assert direction(_limbs_down(sk, Rw, ["hand_l"]), arm) @ down(Rw, chest, 1.0) > 0.999
+    assert direction(_limbs_down(sk, Rw, ["hand_l", "hand_r"]), arm) @ down(Rw, chest, 1.0) > 0.999
+    assert direction(_limbs_down(sk, Rt, ["hand_l"]), arm) @ down(Rt, chest, 1.0) > 0.999
+    assert direction(_limbs_down(sk, Rt, ["hand_l", "hand_r"]), arm) @ down(Rt, pelvis, 1.0) > 0.999
     rest = sk.tails[q["thigh_r"]] - sk.heads[q["thigh_r"]]
     want = Rw[q["spine_01"]] @ rest / np.linalg.norm(rest)
     R1 = _limbs_down(sk, Rw, ["foot_r"])
