@@ -623,49 +623,47 @@ def _pose_energy(skel, Rw: np.ndarray) -> float:
     return float(np.sum(matrix_to_axis_angle(relative_from_world(skel.parents, Rw))[1:] ** 2))
 
 
-def _arm_down(skel, Rw: np.ndarray, side: float, chest: bool = False) -> np.ndarray:
-    """World rotations with the ``side`` (+1 left, -1 right) upper arm turned (smallest rotation, the whole
-    arm with it) to hang along the pelvis' down direction (``chest``: the chest's, the bone that carries the
-    shoulders)."""
-    from .fitting import minimal_rotation
+def _bones(skel, role: str, side: float | None = None) -> list:
+    """The bones of ``role`` (:func:`o3dskin.posing.bone_role`), on ``side`` (+1 left, -1 right) if given."""
     from .posing import bone_role, bone_side
 
-    arm = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "upperarm" and bone_side(skel.heads[q, 0]) == side]
-    pelvis = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "pelvis"]
+    return [q for q, nm in enumerate(skel.names)
+            if bone_role(nm) == role and (side is None or bone_side(skel.heads[q, 0]) == side)]
+
+
+def _swing(skel, Rw: np.ndarray, q: int, direction: np.ndarray) -> np.ndarray:
+    """World rotations with bone ``q`` turned (smallest rotation, its whole subtree with it) to point along
+    ``direction``."""
+    from .fitting import minimal_rotation
+
+    Q = minimal_rotation(Rw[q] @ (skel.tails[q] - skel.heads[q]), direction)
+    Rw = Rw.copy()
+    sub = skel.descendants(q)
+    Rw[sub] = Q[None] @ Rw[sub]
+    return Rw
+
+
+def _arm_down(skel, Rw: np.ndarray, side: float, chest: bool = False) -> np.ndarray:
+    """World rotations with the ``side`` (+1 left, -1 right) upper arm turned (:func:`_swing`) to hang along
+    the pelvis' down direction (``chest``: the chest's, the bone that carries the shoulders)."""
+    arm, pelvis = _bones(skel, "upperarm", side), _bones(skel, "pelvis")
     if not arm:
         return Rw
     q = arm[0]
     ref = skel.parents[skel.parents[q]] if chest and skel.parents[q] >= 0 else (pelvis[0] if pelvis else 0)
-    down = Rw[ref] @ np.array([0.0, -1.0, 0.0])
     # hang slightly outwards, clear of the hip
-    out = Rw[ref] @ np.array([side, 0.0, 0.0])
-    target = down + 0.15 * out
-    cur = Rw[q] @ (skel.tails[q] - skel.heads[q])
-    Q = minimal_rotation(cur, target)
-    Rw = Rw.copy()
-    sub = skel.descendants(q)
-    Rw[sub] = Q[None] @ Rw[sub]
-    return Rw
+    return _swing(skel, Rw, q, Rw[ref] @ np.array([0.15 * side, -1.0, 0.0]))
 
 
 def _leg_down(skel, Rw: np.ndarray, side: float) -> np.ndarray:
-    """World rotations with the ``side`` (+1 left, -1 right) thigh turned (smallest rotation, the whole leg with
-    it) to its rest direction in the frame of the lowest spine bone: a leg without pairs follows the pelvis,
-    which only the other leg and the spine place, and can be swung far out of any plausible pose."""
-    from .fitting import minimal_rotation
-    from .posing import bone_role, bone_side
-
-    leg = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "thigh" and bone_side(skel.heads[q, 0]) == side]
-    spine = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "spine"]
+    """World rotations with the ``side`` (+1 left, -1 right) thigh turned (:func:`_swing`) to its rest
+    direction in the frame of the lowest spine bone: a leg without pairs follows the pelvis, which only the
+    other leg and the spine place, and can be swung far out of any plausible pose."""
+    leg, spine = _bones(skel, "thigh", side), _bones(skel, "spine")
     if not leg or not spine:
         return Rw
     q = leg[0]
-    rest = skel.tails[q] - skel.heads[q]
-    Q = minimal_rotation(Rw[q] @ rest, Rw[spine[0]] @ rest)
-    Rw = Rw.copy()
-    sub = skel.descendants(q)
-    Rw[sub] = Q[None] @ Rw[sub]
-    return Rw
+    return _swing(skel, Rw, q, Rw[spine[0]] @ (skel.tails[q] - skel.heads[q]))
 
 
 _CHEST_TURN_MAX = np.radians(45.0)  # chest vs pelvis rotation beyond which the chest frame is not trusted
@@ -679,17 +677,14 @@ def _limbs_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
     body came out backwards), then from the pelvis; a foot dropped alone starts below the spine, both feet keep
     the pose they were fitted with (which measured better: on a walk frame facing backwards straightened legs
     fitted the target better than the right facing did)."""
-    from .posing import bone_role
+    from .skeleton import matrix_to_axis_angle
 
     feet = [role for role in dropped if role.startswith("foot")]
     hands = [role for role in dropped if role.startswith("hand")]
     chest = len(hands) == 1
-    if len(hands) == 2:
-        pelvis = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "pelvis"]
-        spine = [q for q, nm in enumerate(skel.names) if bone_role(nm) == "spine"]
-        if pelvis and spine:
-            Rr = Rw[pelvis[0]].T @ Rw[spine[-1]]
-            chest = float(np.arccos(np.clip((np.trace(Rr) - 1.0) / 2.0, -1.0, 1.0))) < _CHEST_TURN_MAX
+    pelvis, spine = _bones(skel, "pelvis"), _bones(skel, "spine")
+    if len(hands) == 2 and pelvis and spine:
+        chest = float(np.linalg.norm(matrix_to_axis_angle(Rw[pelvis[0]].T @ Rw[spine[-1]]))) < _CHEST_TURN_MAX
     for role in hands:
         Rw = _arm_down(skel, Rw, +1.0 if role == "hand_l" else -1.0, chest=chest)
     if len(feet) == 1:
