@@ -38,6 +38,27 @@ TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
 # mean confidence below which a correspondence is reported unreliable: the benchmark's maps score 0.79-0.93
 # where they are right, 0.07-0.54 where a target came out upside down or 8+ cm off on average
 RELIABLE_CONFIDENCE = 0.6
+# mean confidence of a limb (head, an arm, a leg) below which it is reported doubtful: on the benchmark's 72
+# cases 8 limbs scored below it, 6 of them more than 5 cm off and none within 2 cm (hands are not judged:
+# fingers explain less even where they are mapped right)
+DOUBTFUL_PART_CONFIDENCE = 0.5
+JUDGED_PARTS = ("head", "arm_l", "arm_r", "leg_l", "leg_r")
+_PART_NAMES = {"head": "the head", "arm_l": "the left arm", "arm_r": "the right arm", "leg_l": "the left leg",
+               "leg_r": "the right leg", "hand_l": "the left hand", "hand_r": "the right hand", "torso": "the torso"}
+
+
+def bone_parts(skeleton) -> np.ndarray:
+    """(B,) body part of each bone: ``head`` (neck and head), ``arm_l``/``arm_r`` (upper arm and forearm),
+    ``hand_l``/``hand_r`` (hand and fingers), ``leg_l``/``leg_r`` (thigh to toes) or ``torso``."""
+    from .posing import bone_role, bone_side
+
+    kind = {"neck": "head", "head": "head", "upperarm": "arm", "forearm": "arm", "hand": "hand", "finger": "hand",
+            "thigh": "leg", "shin": "leg", "foot": "leg", "toe": "leg"}
+    out = []
+    for q, nm in enumerate(skeleton.names):
+        k = kind.get(bone_role(nm) or "", "torso")
+        out.append(k if k in ("head", "torso") else f"{k}_{'l' if bone_side(skeleton.heads[q, 0]) > 0 else 'r'}")
+    return np.array(out)
 
 
 class HeatGeodesics:
@@ -317,6 +338,27 @@ class Correspondence:
         """False when the registered template explains the target poorly (:attr:`mean_confidence` below
         :data:`RELIABLE_CONFIDENCE`): most often a wrongly labelled limb or a body mapped upside down."""
         return self.mean_confidence >= RELIABLE_CONFIDENCE
+
+    @property
+    def part_confidence(self) -> dict:
+        """Mean :attr:`confidence` of the target points embedded on each body part of the template
+        (:func:`bone_parts`: the part of the bone that weighs most on the embedded point): tells which limb of
+        a doubtful map is wrong."""
+        W = self._template.weights
+        part = bone_parts(self._template.skeleton)[np.asarray(W.argmax(1)).ravel()[self.p2p]]
+        return {p: float(self.confidence[part == p].mean()) for p in _PART_NAMES if np.any(part == p)}
+
+    @property
+    def doubtful_parts(self) -> list:
+        """The head, arms and legs whose :attr:`part_confidence` is below :data:`DOUBTFUL_PART_CONFIDENCE`:
+        most often a limb labelled wrong, even where the whole map is :attr:`reliable`."""
+        pc = self.part_confidence
+        return [p for p in JUDGED_PARTS if p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE]
+
+    def describe_doubts(self) -> str:
+        """The :attr:`doubtful_parts` in words, with their confidences ('' if none)."""
+        pc = self.part_confidence
+        return ", ".join(f"{_PART_NAMES[p]} ({pc[p]:.2f})" for p in self.doubtful_parts)
 
     @property
     def basis_template(self):
@@ -869,13 +911,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under, a head
         # fused with the hands raised onto it): its rings cannot fit; drop that limb (and the torso rings, whose
-        # limb mask it spoils) and fit again; the surface registration places it. The head only while three
-        # limbs keep their rings
+        # limb mask it spoils) and fit again; the surface registration places it. The head only first and while
+        # three limbs keep their rings (after a foot was dropped, a stylised character's big head was dropped
+        # instead of its other, unfit foot)
         kept = None
         for _ in range(0 if core else 2):
             med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
             present = [q for q in range(1, 5) if np.any(roles == q)]
-            worst = max(present + ([0] if np.any(roles == 0) and len(present) >= 3 else []), key=lambda q: med[q])
+            worst = max(present + ([0] if np.any(roles == 0) and len(present) >= 3 and not dropped else []),
+                        key=lambda q: med[q])
             others = [med[q] for q in range(5) if q != worst and np.any(roles == q)]
             if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
                 break

@@ -190,10 +190,11 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     regressor through the point-to-point map) or ``registration`` (the registered, body-adapted template's own
     joints: free, but they follow the template's smooth shape rather than the target's surface).
     ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
-    registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`)
-    raises an :class:`UnreliableCorrespondenceWarning`; the rig is returned all the same.
+    registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`),
+    or one whose head, arm or leg it explains poorly (``doubtful_parts``), raises an
+    :class:`UnreliableCorrespondenceWarning` naming the doubtful limbs; the rig is returned all the same.
     """
-    from .correspondence import RELIABLE_CONFIDENCE, correspond
+    from .correspondence import DOUBTFUL_PART_CONFIDENCE, RELIABLE_CONFIDENCE, correspond
     from .geometry import as_shape, clean, load_geometry
     from .restpose import recover_rest_pose, scaled_rest_joints, unpose
     from .skeleton_transfer import transfer_skeleton
@@ -218,11 +219,18 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     shape = clean(raw)
     step(1)
     corr = correspond(tpl, shape, landmarks=landmarks, seed=seed)
+    doubts = corr.describe_doubts()
     if not corr.reliable:
         warnings.warn(UnreliableCorrespondenceWarning(
             f"the automatic correspondence looks unreliable (mean confidence {corr.mean_confidence:.2f} < "
-            f"{RELIABLE_CONFIDENCE}): a limb may be labelled wrong or the body mapped upside down; check the "
-            "result (o3dskin render / view) or pass landmarks"), stacklevel=2)
+            f"{RELIABLE_CONFIDENCE}): a limb may be labelled wrong or the body mapped upside down"
+            + (f"; doubtful: {doubts}" if doubts else "") + "; check the result (o3dskin render / view) or pass "
+            "landmarks"), stacklevel=2)
+    elif doubts:
+        warnings.warn(UnreliableCorrespondenceWarning(
+            f"part of the automatic correspondence looks unreliable: {doubts} (confidence < "
+            f"{DOUBTFUL_PART_CONFIDENCE}) may be labelled or placed wrong; check the result (o3dskin render / "
+            "view) or pass landmarks"), stacklevel=2)
     step(2)
     W = transfer_weights(tpl, shape, corr, method=method)
     step(3)

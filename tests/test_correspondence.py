@@ -234,6 +234,28 @@ def test_reliability_flag_and_rig_warning(tpl, monkeypatch):
     assert r.n_points == sh.n_points
 
 
+def test_doubtful_limb_named(tpl):
+    """A reliable map (mean confidence 0.7) with one arm wrong (both hands on the hips, fused: the right arm
+    15 cm off): its part confidence names it, and rig() warns of that arm; a good map names nothing."""
+    import warnings
+
+    from o3dskin.rig import UnreliableCorrespondenceWarning, rig
+
+    good = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))
+    assert good.doubtful_parts == [] and good.describe_doubts() == ""
+    assert min(good.part_confidence[p] for p in ("head", "arm_l", "arm_r", "leg_l", "leg_r")) > 0.8
+    c = Generator(5).case(53, kind="remeshed", style="contact")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh, seed=3)
+    assert cor.reliable and cor.doubtful_parts == ["arm_r"]
+    assert _region_err(tpl, cor, c.template_points[sh.index_map], ["upperarm_r", "lowerarm_r"]) > 0.05
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rig(as_shape(c.points, c.faces), tpl, seed=3)
+    msgs = [str(w.message) for w in caught if issubclass(w.category, UnreliableCorrespondenceWarning)]
+    assert len(msgs) == 1 and "the right arm (0." in msgs[0], msgs
+
+
 def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     """Below the second-opinion level other labellings are registered in full and the best explained target wins:
     forced on a posed template copy, the right labelling must survive the comparison."""
