@@ -27,8 +27,9 @@ from .skeleton import Skeleton, forward_kinematics
 
 
 class UnreliableCorrespondenceWarning(UserWarning):
-    """:func:`rig` found the automatic correspondence unreliable (see
-    :attr:`o3dskin.correspondence.Correspondence.reliable`); the rig is returned all the same."""
+    """:func:`rig` found the automatic correspondence unreliable, as a whole or on a limb (see
+    :attr:`o3dskin.correspondence.Correspondence.reliable` and ``doubtful_parts``); the rig is returned all the
+    same."""
 
 
 REQUIRED_KEYS = ("bone_names", "parents", "weights", "joints", "rest_points", "rest_joints", "pose", "trans",
@@ -220,17 +221,16 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     step(1)
     corr = correspond(tpl, shape, landmarks=landmarks, seed=seed)
     doubts = corr.describe_doubts()
+    advice = "check the result (o3dskin render / view) or pass landmarks"
     if not corr.reliable:
         warnings.warn(UnreliableCorrespondenceWarning(
             f"the automatic correspondence looks unreliable (mean confidence {corr.mean_confidence:.2f} < "
             f"{RELIABLE_CONFIDENCE}): a limb may be labelled wrong or the body mapped upside down"
-            + (f"; doubtful: {doubts}" if doubts else "") + "; check the result (o3dskin render / view) or pass "
-            "landmarks"), stacklevel=2)
+            + (f"; doubtful: {doubts}" if doubts else "") + f"; {advice}"), stacklevel=2)
     elif doubts:
         warnings.warn(UnreliableCorrespondenceWarning(
             f"part of the automatic correspondence looks unreliable: {doubts} (confidence < "
-            f"{DOUBTFUL_PART_CONFIDENCE}) may be labelled or placed wrong; check the result (o3dskin render / "
-            "view) or pass landmarks"), stacklevel=2)
+            f"{DOUBTFUL_PART_CONFIDENCE}) may be labelled or placed wrong; {advice}"), stacklevel=2)
     step(2)
     W = transfer_weights(tpl, shape, corr, method=method)
     step(3)
