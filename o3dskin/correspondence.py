@@ -39,9 +39,10 @@ TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
 # where they are right, 0.07-0.54 where a target came out upside down or 8+ cm off on average
 RELIABLE_CONFIDENCE = 0.6
 # mean confidence of a limb (head, an arm, a leg) below which it is reported doubtful: on the benchmark's 72
-# cases 8 limbs scored below it, 6 of them more than 5 cm off and none within 2 cm (hands are not judged:
-# fingers explain less even where they are mapped right)
-DOUBTFUL_PART_CONFIDENCE = 0.5
+# cases 5 limbs score below it, all more than 5 cm off (at 0.5: 8, 6 of them); the real characters' lowest limb
+# on a reliable map scores 0.48 (stylised hair, boots: mapped right). Hands are not judged: fingers explain less
+# even where they are mapped right
+DOUBTFUL_PART_CONFIDENCE = 0.45
 JUDGED_PARTS = ("head", "arm_l", "arm_r", "leg_l", "leg_r")
 _PART_NAMES = {"head": "the head", "arm_l": "the left arm", "arm_r": "the right arm", "leg_l": "the left leg",
                "leg_r": "the right leg", "hand_l": "the left hand", "hand_r": "the right hand", "torso": "the torso"}
