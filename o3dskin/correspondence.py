@@ -48,20 +48,6 @@ _PART_NAMES = {"head": "the head", "arm_l": "the left arm", "arm_r": "the right 
                "leg_r": "the right leg", "hand_l": "the left hand", "hand_r": "the right hand", "torso": "the torso"}
 
 
-def bone_parts(skeleton) -> np.ndarray:
-    """(B,) body part of each bone: ``head`` (neck and head), ``arm_l``/``arm_r`` (upper arm and forearm),
-    ``hand_l``/``hand_r`` (hand and fingers), ``leg_l``/``leg_r`` (thigh to toes) or ``torso``."""
-    from .posing import bone_role, bone_side
-
-    kind = {"neck": "head", "head": "head", "upperarm": "arm", "forearm": "arm", "hand": "hand", "finger": "hand",
-            "thigh": "leg", "shin": "leg", "foot": "leg", "toe": "leg"}
-    out = []
-    for q, nm in enumerate(skeleton.names):
-        k = kind.get(bone_role(nm) or "", "torso")
-        out.append(k if k in ("head", "torso") else f"{k}_{'l' if bone_side(skeleton.heads[q, 0]) > 0 else 'r'}")
-    return np.array(out)
-
-
 class HeatGeodesics:
     """Geodesic distances from sources by the heat method (precomputed once per shape)."""
 
@@ -343,23 +329,28 @@ class Correspondence:
     @property
     def part_confidence(self) -> dict:
         """Mean :attr:`confidence` of the target points embedded on each body part of the template
-        (:func:`bone_parts`: the part of the bone that weighs most on the embedded point): tells which limb of
-        a doubtful map is wrong."""
+        (:func:`o3dskin.posing.bone_parts`: the part of the bone that weighs most on the embedded point): tells
+        which limb of a doubtful map is wrong."""
+        from .posing import bone_parts
+
         W = self._template.weights
         part = bone_parts(self._template.skeleton)[np.asarray(W.argmax(1)).ravel()[self.p2p]]
         return {p: float(self.confidence[part == p].mean()) for p in _PART_NAMES if np.any(part == p)}
+
+    @staticmethod
+    def _doubtful(pc: dict) -> list:
+        return [p for p in JUDGED_PARTS if p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE]
 
     @property
     def doubtful_parts(self) -> list:
         """The head, arms and legs whose :attr:`part_confidence` is below :data:`DOUBTFUL_PART_CONFIDENCE`:
         most often a limb labelled wrong, even where the whole map is :attr:`reliable`."""
-        pc = self.part_confidence
-        return [p for p in JUDGED_PARTS if p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE]
+        return self._doubtful(self.part_confidence)
 
     def describe_doubts(self) -> str:
         """The :attr:`doubtful_parts` in words, with their confidences ('' if none)."""
         pc = self.part_confidence
-        return ", ".join(f"{_PART_NAMES[p]} ({pc[p]:.2f})" for p in self.doubtful_parts)
+        return ", ".join(f"{_PART_NAMES[p]} ({pc[p]:.2f})" for p in self._doubtful(pc))
 
     @property
     def basis_template(self):

@@ -71,6 +71,18 @@ def bone_side(head_x: float, tol: float = 0.03) -> float:
     return float(np.sign(head_x)) if abs(head_x) > tol else 0.0
 
 
+def bone_parts(skeleton: Skeleton) -> np.ndarray:
+    """(B,) body part of each bone: ``head`` (neck and head), ``arm_l``/``arm_r`` (upper arm and forearm),
+    ``hand_l``/``hand_r`` (hand and fingers), ``leg_l``/``leg_r`` (thigh to toes) or ``torso`` (the rest)."""
+    kind = {"neck": "head", "head": "head", "upperarm": "arm", "forearm": "arm", "hand": "hand", "finger": "hand",
+            "thigh": "leg", "shin": "leg", "foot": "leg", "toe": "leg"}
+    out = []
+    for q, nm in enumerate(skeleton.names):
+        k = kind.get(bone_role(nm) or "", "torso")
+        out.append(k if k in ("head", "torso") else f"{k}_{'l' if bone_side(skeleton.heads[q, 0]) > 0 else 'r'}")
+    return np.array(out)
+
+
 class PoseSampler:
     """Builds and samples poses for one skeleton: ``PoseSampler(template.skeleton).sample(rng, "action")``."""
 
