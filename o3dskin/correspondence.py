@@ -19,7 +19,9 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
    ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access;
 5. second looks: labellings that dropped a hand (started hanging down) registered again with it kept; a
    doubtfully explained map's runner-ups; for a map that explains hardly anything, a labelling read off a
-   registration started from the principal axes alone. The best explained target (mean confidence) wins.
+   registration started from the principal axes alone. The best explained target (mean confidence) wins;
+6. the winner's registration gets a few last steps pairing target points with the template only (no template
+   vertex pulled into a hole of the scan), and the target is embedded again.
 """
 from __future__ import annotations
 
@@ -448,6 +450,13 @@ _ANCHOR_WEIGHT = 0.1  # weight of the ring anchors in the hypotheses' registrati
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
 _REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6)) + ((0.015, 0.6),) * 7  # (max pair distance, min cos)
 _LAM_SHAPE_FINAL = 1e-3
+# the chosen registration's last steps pair every target point with the template but no template vertex with
+# the target: where the target has no data for a template part (a hole in a scan, a foot merged with the other,
+# a hand fused with the body) its vertices are otherwise pulled to whatever lies nearest, and the rest shape
+# bends or slides to reach it (a walk frame's whole map sat 4 cm too high: 4.6 -> 2.9 cm). Only after every
+# choice: labellings are judged by how well their registration explains the target, which is what these steps
+# optimise, so run on every candidate they let a wrong labelling win (a walk frame turned backwards, 7 -> 36 cm)
+_POLISH = ((0.015, 0.6),) * 4
 # the refinement's damping of the bone rotations (the hypotheses' registrations use 1e-3): less lets the small
 # bones (fingers, toes, neck) follow the surface once the labelling is settled
 _LAM_POSE_FINAL = 3e-5
@@ -787,7 +796,8 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
        too); the best surface fit wins — a mirrored labelling means a body facing backwards, which cannot fit;
     4. the winner is refined and every target point is embedded on the template's rest surface (closest point
        of the registered template: triangle + barycentric), with a confidence from distance and normal
-       agreement.  ``C`` (``k`` eigenfunctions) is the functional map of that point map, computed on first
+       agreement (after second looks at doubtful labellings, and last steps that pair target points with the
+       template only).  ``C`` (``k`` eigenfunctions) is the functional map of that point map, computed on first
        access of ``basis_target``.
 
     ``landmarks``: optional (m, 2) integer pairs (template vertex, target point index) that are trusted; they
@@ -1052,22 +1062,24 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
         return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm[idx], 1), 0.0, 1.0), tri, bary
 
-    def finish(r0, Rw, trans, shape_c, scale):
-        """---- 4. refinement (on a denser sample) and embedding of the target on the template's surface."""
-        r = r0.resampled(_REFINE_POINTS, seed + 3) if refine and _REFINE_POINTS != _REG_POINTS else r0.copy()
+    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, both_ways=True, resample=True):
+        """---- 4. refinement (on a denser sample, unless ``resample`` is off) and embedding of the target on the
+        template's surface."""
+        dense = resample and refine and _REFINE_POINTS != _REG_POINTS
+        r = r0.resampled(_REFINE_POINTS, seed + 3) if dense else r0.copy()
         r.c[:] = shape_c
         r.scale = scale
         rms = None
         if refine:
-            for max_d, cmin in _REFINE:
+            for max_d, cmin in steps:
                 Rw, trans, rms = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
                                         lam_pose=_LAM_POSE_FINAL, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
-                                        morph_prior=_MORPH_PRIOR)
+                                        morph_prior=_MORPH_PRIOR, both_ways=both_ways)
         posed_all, _, G = r.posed(Rw, trans)
         posed = posed_all[:nv]
         conf, tri, bary = explained(posed, slice(None))
         return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
-                    conf=conf, rest=r.rest_vertices().copy(), scale=r.scale)
+                    conf=conf, rest=r.rest_vertices().copy(), scale=r.scale, reg=r)
 
     # ---- 5. a second look at the arms: the chosen labelling and its facing relatives each with the hand they
     # dropped kept (a raised or bent arm, not a hand at the thigh); each look gets the full registration while the
@@ -1168,6 +1180,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         j = int(np.argmax(scores))
         if j > 0:
             c, fin = (x, fx) if j == 1 else (y, fy)
+    info["judged_confidence"] = float(fin["conf"].mean())  # what the choices compared (before the polish)
+    if refine and _POLISH:
+        # ---- 6. the choice made, its registration polished pairing target points with the template only
+        fin = finish(fin["reg"], fin["Rw"], fin["trans"], fin["reg"].c.copy(), fin["scale"], steps=_POLISH,
+                     both_ways=False, resample=False)
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]
     info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())

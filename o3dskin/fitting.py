@@ -300,11 +300,14 @@ class LBSRegistration:
         vn = self._vf @ fn
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
-    def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float):
-        """(template vertex, target point, normal) pairs from both directions."""
+    def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float, both_ways: bool = True):
+        """(template vertex, target point, normal) pairs from both directions; ``both_ways=False``: target ->
+        template only (the first part of the two-way list)."""
         tree_P = cKDTree(P[: self.ns])
         d1, i1 = tree_P.query(self.T)  # target -> template
         ok1 = (d1 < max_dist) & (np.sum(Pn[i1] * self.Tn, 1) > cos_min)
+        if not both_ways:
+            return i1[ok1], self.T[ok1], self.Tn[ok1]
         d2, j2 = self.tree_T.query(P[self.tsel])
         ok2 = (d2 < max_dist) & (np.sum(Pn[self.tsel] * self.Tn[j2], 1) > cos_min)
         vi = np.concatenate([i1[ok1], self.tsel[ok2]])
@@ -321,7 +324,7 @@ class LBSRegistration:
 
     def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
              anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False,
-             shape_prior: float = 0.0, morph_prior: float = 0.0):
+             shape_prior: float = 0.0, morph_prior: float = 0.0, both_ways: bool = True):
         """One Gauss-Newton step; returns updated (Rw, trans) and the rms residual.
 
         ``pairs=None``: point-to-plane on closest-point pairs (both directions) within ``max_dist`` whose normals
@@ -333,7 +336,8 @@ class LBSRegistration:
         rest-shape displacement itself to zero (``lam_shape`` only damps its increments), so the global scale,
         not an inflated shape, takes a body's size.  ``morph_prior > 0``: also solve the body-shape model's
         coefficients (with or without the free-form displacement of ``solve_shape``), under a unit Gaussian prior
-        of that weight.
+        of that weight. ``both_ways=False``: closest-point pairs from the target to the template only (no template
+        vertex is pulled toward the target where the target has no data).
         """
         P, M, G = self.posed(Rw, trans)
 
@@ -345,7 +349,7 @@ class LBSRegistration:
 
         if pairs is None:
             Pn = self.vertex_normals(P, self.F)
-            vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min)
+            vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min, both_ways)
             rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
             if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
                 av, at, an, aw = fixed(np.asarray(anchors[0]), np.asarray(anchors[1], float), anchor_scale)

@@ -272,7 +272,7 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     cor = correspond(tpl, sh)  # every alternative refined in full
     so = cor.info["second_opinion"]
     n_alt = (len(so) - 1) // 2
-    assert n_alt >= 1 and cor.mean_confidence == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
+    assert n_alt >= 1 and cor.info["judged_confidence"] == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
     e = _err(cor, tpl.vertices[sh.index_map])
     assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
     monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 0.0)
@@ -303,7 +303,7 @@ def test_dropped_hand_looked_at_again(tpl):
     cor = correspond(tpl, sh, seed=2)
     looks = cor.info["hand_looks"]
     assert cor.info.get("hand_kept", "").startswith("hand")
-    assert cor.mean_confidence == pytest.approx(max(looks[-2:]), abs=1e-4)
+    assert cor.info["judged_confidence"] == pytest.approx(max(looks[-2:]), abs=1e-4)
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
 
@@ -319,6 +319,17 @@ def test_misplaced_head_tip_dropped(tpl):
     gt = c.template_points[sh.index_map]
     assert _region_err(tpl, cor, gt, ["head"]) < 0.02
     assert _err(cor, gt).mean() < 0.02
+
+
+def test_chosen_map_polished_from_the_target_side(tpl):
+    """A cloud walk frame (two holes) whose right foot gives no tip, so its leg has no ring pairs: pulled toward
+    the target where that has no data for it, the template slid and its whole map sat 4 cm too high (4.6 cm mean
+    error). The chosen registration's last steps pair target points with the template only."""
+    c = Generator(0).case(5, kind="cloud", style="walk")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=5)
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.035, f"mean {e.mean() * 100:.1f} cm"
 
 
 def _region_err(tpl, cor, gt, bones):
@@ -392,7 +403,7 @@ def test_mislabelled_tips_relabelled_from_the_axes(tpl):
     c = Generator(0).case(10, kind="cloud", style="contact", n_points=8000)
     sh = clean(as_shape(c.points))
     cor = correspond(tpl, sh, seed=10)
-    assert cor.info["relabelled"][0] < 0.35 and cor.mean_confidence == pytest.approx(max(cor.info["relabelled"]), abs=1e-4)
+    assert cor.info["relabelled"][0] < 0.35 and cor.info["judged_confidence"] == pytest.approx(max(cor.info["relabelled"]), abs=1e-4)
     assert cor.reliable
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.08, f"mean {e.mean() * 100:.1f} cm"
