@@ -1183,8 +1183,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     info["judged_confidence"] = float(fin["conf"].mean())  # what the choices compared (before the polish)
     if refine and _POLISH:
         # ---- 6. the choice made, its registration polished pairing target points with the template only
-        fin = finish(fin["reg"], fin["Rw"], fin["trans"], fin["reg"].c.copy(), fin["scale"], steps=_POLISH,
-                     both_ways=False, resample=False)
+        chosen = fin["reg"]
+        fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POLISH, both_ways=False,
+                     resample=False)
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]
     info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())
