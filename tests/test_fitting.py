@@ -143,16 +143,11 @@ def test_morph_basis_shape_is_checked():
 
 def test_pairs_one_way_are_the_target_side_of_both_ways():
     """``both_ways=False`` keeps only the target -> template pairs, which lead the two-way list."""
-    t = load_template()
-    rng = np.random.default_rng(0)
-    idx = rng.choice(len(t.vertices), 800, replace=False)
-    T = t.vertices[idx] + rng.normal(0, 0.002, (800, 3))
-    r = LBSRegistration(t.vertices, t.faces, t.weights, t.skeleton, T, np.tile([0.0, 0.0, 1.0], (800, 1)),
-                        max_points=500)
-    P, _, _ = r.posed(np.tile(np.eye(3), (t.skeleton.n_bones, 1, 1)), np.zeros(3))
-    Pn = r.vertex_normals(P, t.faces)
-    v2, t2, n2 = r.pairs(P, Pn, 0.05, -1.0)
-    v1, t1, n1 = r.pairs(P, Pn, 0.05, -1.0, both_ways=False)
+    tpl, reg, _, _ = _setup(False)
+    P, _, _ = reg.posed(np.tile(np.eye(3), (tpl.skeleton.n_bones, 1, 1)), np.zeros(3))
+    Pn = reg.vertex_normals(P, tpl.faces)
+    v2, t2, n2 = reg.pairs(P, Pn, 0.05, -1.0)
+    v1, t1, n1 = reg.pairs(P, Pn, 0.05, -1.0, both_ways=False)
     assert 0 < len(v1) < len(v2)
     assert len(v2) - len(v1) > 100  # the template -> target pairs left out
     np.testing.assert_array_equal(v1, v2[: len(v1)])
