@@ -885,7 +885,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         poses, trans = r.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
                                    solve_scale=True)
         Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
-        return Rw, trans, r.scale, np.linalg.norm(r.posed(Rw, trans)[0][ids] - tgt, axis=1)
+        return Rw, trans, r.scale, np.linalg.norm(r.posed(Rw, trans, ids)[0] - tgt, axis=1)
 
     def pair_fit(item):
         """One labelling: its ring pairs, the pose fit to them, unusable limbs dropped."""
@@ -1167,7 +1167,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         R3, t3 = full_fit(x, r3)
         from scipy.optimize import linear_sum_assignment
 
-        D = np.linalg.norm(r3.posed(R3, t3)[0][td["tips"]][:, None, :] - Ps[tipS][None, :, :], axis=2)
+        D = np.linalg.norm(r3.posed(R3, t3, td["tips"])[0][:, None, :] - Ps[tipS][None, :, :], axis=2)
         perm = np.asarray(linear_sum_assignment(D)[1], np.int64)
         y = pair_fit((300, perm))
         info["relabelled_tips"] = perm.tolist()

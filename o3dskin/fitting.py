@@ -209,6 +209,9 @@ class LBSRegistration:
             if self.BmJ is None or self.BmJ.shape != (skeleton.n_bones, 3, M):
                 raise ValueError(f"morph_joints: expected shape ({skeleton.n_bones}, 3, {M})")
         self.b = None if self.Bm is None else np.zeros(self.Bm.shape[-1])
+        # morph_joints in the (axis, bone) order of the Jacobian's joint sensitivities
+        self._BmJ_cb = None if self.BmJ is None else np.ascontiguousarray(
+            np.transpose(self.BmJ, (1, 0, 2)).reshape(-1, self.BmJ.shape[-1]))
         self._D = descendant_matrix(skeleton.parents)  # (B, B): row b sums omega over b and its ancestors
         # global scale about the origin, applied after posing: bodies differ in size far beyond what a
         # low-frequency shape displacement should absorb (posed point = scale * LBS(rest; pose, trans))
@@ -268,8 +271,9 @@ class LBSRegistration:
             J = J + self.BmJ @ self.b
         return J
 
-    def posed(self, Rw: np.ndarray, trans: np.ndarray):
-        """(posed points, blended (n, 3, 4) transforms, (B, 4, 4) bone transforms) for world rotations ``Rw``.
+    def posed(self, Rw: np.ndarray, trans: np.ndarray, rows: np.ndarray | None = None):
+        """(posed points, blended (n, 3, 4) transforms, (B, 4, 4) bone transforms) for world rotations ``Rw``;
+        ``rows``: only those points (and their transforms), same values.
 
         Same as :func:`o3dskin.skeleton.forward_kinematics` on the relative rotations, vectorised over bones:
         posed head g_q = j_0 + trans + sum over q's chain of Rw_parent(a) (j_a - j_parent(a))."""
@@ -285,8 +289,9 @@ class LBSRegistration:
         G[:, :3, :3] = Rw
         G[:, :3, 3] = g
         G[:, 3, 3] = 1.0
-        M = (self.W @ A.reshape(-1, 12)).reshape(-1, 3, 4)
-        X = self._rest()
+        Wr = self.W if rows is None else self.W[rows]
+        M = (Wr @ A.reshape(-1, 12)).reshape(-1, 3, 4)
+        X = self._rest() if rows is None else self._rest()[rows]
         P = self.scale * (np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3])
         return P, M, G
 
@@ -303,7 +308,7 @@ class LBSRegistration:
     def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float, both_ways: bool = True):
         """(template vertex, target point, normal) pairs from both directions; ``both_ways=False``: target ->
         template only (the first part of the two-way list)."""
-        tree_P = cKDTree(P[: self.ns])
+        tree_P = cKDTree(P[: self.ns], balanced_tree=False)  # built every step: the quick build pays
         d1, i1 = tree_P.query(self.T)  # target -> template
         ok1 = (d1 < max_dist) & (np.sum(Pn[i1] * self.Tn, 1) > cos_min)
         if not both_ways:
@@ -339,12 +344,16 @@ class LBSRegistration:
         of that weight. ``both_ways=False``: closest-point pairs from the target to the template only (no template
         vertex is pulled toward the target where the target has no data).
         """
-        P, M, G = self.posed(Rw, trans)
+        if pairs is None:
+            P, M, G = self.posed(Rw, trans)
+        else:  # fixed pairs: only their template points are posed
+            rows, local = np.unique(np.asarray(pairs[0]), return_inverse=True)
+            P, M, G = self.posed(Rw, trans, rows)
 
-        def fixed(v0, t0, scale):
+        def fixed(li, v0, t0, scale):
             m = len(v0)
-            d3 = np.linalg.norm(P[v0] - t0, axis=1)  # robust weight from the full 3D distance of each pair
-            return (np.tile(v0, 3), np.tile(t0, (3, 1)), np.repeat(np.eye(3), m, axis=0),
+            d3 = np.linalg.norm(P[li] - t0, axis=1)  # robust weight from the full 3D distance of each pair
+            return (np.tile(li, 3), np.tile(v0, 3), np.tile(t0, (3, 1)), np.repeat(np.eye(3), m, axis=0),
                     np.tile(1.0 / (1.0 + (d3 / scale) ** 2) ** 2, 3))
 
         if pairs is None:
@@ -352,49 +361,60 @@ class LBSRegistration:
             vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min, both_ways)
             rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
             if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
-                av, at, an, aw = fixed(np.asarray(anchors[0]), np.asarray(anchors[1], float), anchor_scale)
+                av0 = np.asarray(anchors[0])
+                _, av, at, an, aw = fixed(av0, av0, np.asarray(anchors[1], float), anchor_scale)
                 aw = aw * (anchor_weight * rw.sum() / max(aw.sum(), 1e-12))
                 vi, tp, nn, rw = (np.concatenate([vi, av]), np.vstack([tp, at]), np.vstack([nn, an]),
                                   np.concatenate([rw, aw]))
+            li = vi  # all points posed: local index = vertex index
         else:
-            vi, tp, nn, rw = fixed(pairs[0], pairs[1], max_dist)
+            li, vi, tp, nn, rw = fixed(local, pairs[0], pairs[1], max_dist)
         if len(vi) < 50:
             return Rw, trans, np.inf
-        r = np.sum((P[vi] - tp) * nn, 1)
+        m = len(vi)
+        Pv = P[li]
+        r = np.sum((Pv - tp) * nn, 1)
         B = self.skel.n_bones
         s = self.scale
         heads = s * G[:, :3, 3]
-        Sd = self.S[vi].toarray()
-        pxn = _cross(P[vi], nn)
-        Jrot = (Sd[:, :, None] * (pxn[:, None, :] - _cross(heads[None, :, :], nn[:, None, :]))).reshape(len(vi), 3 * B)
-        cols = [Jrot, s * nn]
+        sw = np.sqrt(rw)
+        Sw = self.S[vi].toarray() * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
+        # rotation of bone b: d(p . n)/d omega_b = S_ib (p_i - h_b) x n_i = S_ib (p_i x n_i - h_b x n_i), with
+        # h_b x n_i = n_i K_b (K_b the transposed cross-product matrix of h_b): one matrix product for all
+        K = np.zeros((3, B, 3))
+        K[0, :, 1], K[0, :, 2] = heads[:, 2], -heads[:, 1]
+        K[1, :, 0], K[1, :, 2] = -heads[:, 2], heads[:, 0]
+        K[2, :, 0], K[2, :, 1] = heads[:, 1], -heads[:, 0]
+        Jrot = (nn @ K.reshape(3, 3 * B)).reshape(m, B, 3)
+        np.subtract(_cross(Pv, nn)[:, None, :], Jrot, out=Jrot)
+        Jrot *= Sw[:, :, None]
+        cols = [Jrot.reshape(m, 3 * B), (s * sw)[:, None] * nn]
         use_free = solve_shape and self.Phi is not None
         use_morph = morph_prior > 0 and self.Bm is not None
         if use_free or use_morph:
-            a = s * np.einsum("mij,mi->mj", M[vi, :, :3], nn)  # (m, 3) = s R^T n
+            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", M[li, :, :3], nn)  # (m, 3) = s R^T n (weighted)
             uS = None
             if use_morph or self.JPhi is not None:
                 # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
-                # (m, B, 3) sensitivity of each pair to the rest joints of the bones that move it
+                # (m, 3, B) sensitivity of each pair to the rest joints of the bones that move it (weighted)
                 Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                uS = s * (nn @ np.transpose(Rp - Rw, (1, 0, 2)).reshape(3, 3 * B)).reshape(-1, B, 3) * Sd[:, :, None]
+                uS = (nn @ (s * np.transpose(Rp - Rw, (1, 2, 0))).reshape(3, 3 * B)).reshape(m, 3, B)
+                uS *= Sw[:, None, :]
         if use_free:
             Jc = a[:, :, None] * self.Phi[vi][:, None, :]  # (m, 3, k): the vertex's own displacement
             if self.JPhi is not None:
-                Jc = Jc + np.matmul(np.transpose(uS, (0, 2, 1)), self.JPhi)  # ... and the joints' (m, 3, k)
-            cols.append(Jc.reshape(len(vi), -1))  # order (axis, k)
+                Jc += (uS.reshape(3 * m, B) @ self.JPhi).reshape(m, 3, -1)  # ... and the joints'
+            cols.append(Jc.reshape(m, -1))  # order (axis, k)
         if use_morph:
             Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])  # (m, M): the vertex's own displacement ...
-            cols.append(Jm + uS.reshape(len(vi), -1) @ self.BmJ.reshape(3 * B, -1))  # ... and the joints'
+            cols.append(Jm + uS.reshape(m, -1) @ self._BmJ_cb)  # ... and the joints'
         if solve_scale:
-            cols.append(np.sum(P[vi] * nn, 1, keepdims=True) / s)
-        J = np.hstack(cols)
-        sw = np.sqrt(rw)
-        Jw = J * sw[:, None]
+            cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
+        Jw = np.hstack(cols)  # the Jacobian, each row times its pair's sqrt weight
         A = Jw.T @ Jw
         g = Jw.T @ (r * sw)
         scale = float(rw.sum())
-        reg = np.zeros(J.shape[1])
+        reg = np.zeros(Jw.shape[1])
         reg[: 3 * B] = lam_pose * scale
         reg[3 * B: 3 * B + 3] = 1e-6 * scale
         if use_free:
