@@ -37,13 +37,14 @@ from .fitting import LBSRegistration
 from .template import Template
 
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
-# mean confidence below which a correspondence is reported unreliable: the benchmark's maps score 0.79-0.93
-# where they are right, 0.07-0.54 where a target came out upside down or 8+ cm off on average
+# mean confidence below which a correspondence is reported unreliable: the benchmark's 72 maps score 0.82-0.98
+# where they are right (mean error below 3.5 cm), 0.70-0.75 where 5-7 cm off; earlier code's upside-down or
+# 8+ cm maps scored 0.07-0.54
 RELIABLE_CONFIDENCE = 0.6
 # mean confidence of a limb (head, an arm, a leg) below which it is reported doubtful: on the benchmark's 72
-# cases 5 limbs score below it, all more than 5 cm off (at 0.5: 8, 6 of them); the real characters' lowest limb
-# on a reliable map scores 0.48 (stylised hair, boots: mapped right). Hands are not judged: fingers explain less
-# even where they are mapped right
+# cases 2 limbs score below it, both more than 5 cm off (11 limbs are; at 0.5: 4 below, all of them off, and a
+# right one at 0.50); the reliable real characters' heads score 0.48-0.49 (stylised hair: mapped right). Hands
+# are not judged: fingers explain less even where they are mapped right
 DOUBTFUL_PART_CONFIDENCE = 0.45
 JUDGED_PARTS = ("head", "arm_l", "arm_r", "leg_l", "leg_r")
 _PART_NAMES = {"head": "the head", "arm_l": "the left arm", "arm_r": "the right arm", "leg_l": "the left leg",
@@ -448,18 +449,24 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
 
 _ANCHOR_WEIGHT = 0.1  # weight of the ring anchors in the hypotheses' registrations (none in the refinement)
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
-_REFINE = ((0.03, 0.5), (0.02, 0.6), (0.02, 0.6)) + ((0.015, 0.6),) * 7  # (max pair distance, min cos)
+_REFINE = ((0.03, 0.5, True), (0.02, 0.6, True), (0.02, 0.6, True)) + ((0.015, 0.6, True),) * 7
+# (max pair distance, min cos, pairs both ways) per Gauss-Newton step
 _LAM_SHAPE_FINAL = 1e-3
-# the chosen registration's last steps pair every target point with the template but no template vertex with
-# the target: where the target has no data for a template part (a hole in a scan, a foot merged with the other,
-# a hand fused with the body) its vertices are otherwise pulled to whatever lies nearest, and the rest shape
-# bends or slides to reach it (a walk frame's whole map sat 4 cm too high: 4.6 -> 2.9 cm). Only after every
-# choice: labellings are judged by how well their registration explains the target, which is what these steps
-# optimise, so run on every candidate they let a wrong labelling win (a walk frame turned backwards, 7 -> 36 cm)
-_POLISH = ((0.015, 0.6),) * 4
 # the refinement's damping of the bone rotations (the hypotheses' registrations use 1e-3): less lets the small
 # bones (fingers, toes, neck) follow the surface once the labelling is settled
 _LAM_POSE_FINAL = 3e-5
+# once every choice is made, the chosen registration is converged further with the bone rotations damped far
+# less: the refinement above stops well short of its optimum (five more runs of it took a cloud from 5.0 to
+# 1.3 cm), but damped that little in the refinement of every candidate it lets a wrong labelling explain the
+# target well enough to win (a walk frame turned backwards, 5 -> 36 cm). Its last steps pair every target point
+# with the template but no template vertex with the target: where the target has no data for a template part (a
+# hole in a scan, a foot merged with the other, a hand fused with the body) its vertices are otherwise pulled to
+# whatever lies nearest, and the rest shape bends or slides to reach it (a walk frame's whole map sat 4 cm too
+# high). Only after the choices too: labellings are judged by how well their registration explains the target,
+# which is what these steps optimise
+_POST = ((0.03, 0.5, True), (0.02, 0.6, True), (0.02, 0.6, True)) + ((0.015, 0.6, True),) * 3 \
+    + ((0.015, 0.6, False),) * 4
+_LAM_POSE_POST = 1e-6
 _REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
 _REFINE_POINTS = 3000  # ... and for the final refinement
 _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
@@ -1062,7 +1069,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
         return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm[idx], 1), 0.0, 1.0), tri, bary
 
-    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, both_ways=True, resample=True):
+    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True):
         """---- 4. refinement (on a denser sample, unless ``resample`` is off) and embedding of the target on the
         template's surface."""
         dense = resample and refine and _REFINE_POINTS != _REG_POINTS
@@ -1071,9 +1078,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r.scale = scale
         rms = None
         if refine:
-            for max_d, cmin in steps:
+            for max_d, cmin, both_ways in steps:
                 Rw, trans, rms = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
-                                        lam_pose=_LAM_POSE_FINAL, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
+                                        lam_pose=lam_pose, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
                                         morph_prior=_MORPH_PRIOR, both_ways=both_ways)
         posed_all, _, G = r.posed(Rw, trans)
         posed = posed_all[:nv]
@@ -1132,11 +1139,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     conf0 = float(fin["conf"].mean())
     if conf0 < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
-        # runner-up and the facing test's relatives get the same full registration and refinement; the best
-        # explained target wins. A doubtful map (not a bad one): they are registered, and the one that explains
-        # the target better than the choice, if any, is refined and compared
+        # runner-up and the facing test's relatives (the next screened labellings where those are fewer: a walk
+        # frame with both feet dropped has no relatives, and both its best screened labellings faced backwards)
+        # get the same full registration and refinement; the best explained target wins. A doubtful map (not a
+        # bad one): they are registered, and the one that explains the target better than the choice, if any, is
+        # refined and compared
         alts, seen_h = [], {c["h"]}
-        for x in cands[:n_full] + list(rel):
+        for x in cands[:n_full] + list(rel) + cands[n_full:]:
             if x["h"] not in seen_h:
                 alts.append(x)
                 seen_h.add(x["h"])
@@ -1180,11 +1189,12 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         j = int(np.argmax(scores))
         if j > 0:
             c, fin = (x, fx) if j == 1 else (y, fy)
-    info["judged_confidence"] = float(fin["conf"].mean())  # what the choices compared (before the polish)
-    if refine and _POLISH:
-        # ---- 6. the choice made, its registration polished pairing target points with the template only
+    info["judged_confidence"] = float(fin["conf"].mean())  # what the choices compared (before step 6)
+    if refine and _POST:
+        # ---- 6. the choice made, its registration converged with little damping, last pairing target points
+        # with the template only
         chosen = fin["reg"]
-        fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POLISH, both_ways=False,
+        fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False)
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]

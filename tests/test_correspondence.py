@@ -235,8 +235,8 @@ def test_reliability_flag_and_rig_warning(tpl, monkeypatch):
 
 
 def test_doubtful_limb_named(tpl):
-    """A reliable map (mean confidence 0.7) with one arm wrong (both hands on the hips, fused: the right arm
-    15 cm off): its part confidence names it, and rig() warns of that arm; a good map names nothing."""
+    """A reliable map (mean confidence 0.83) with one arm wrong (a crouched action pose scanned: the right arm
+    14 cm off): its part confidence names it, and rig() warns of that arm; a good map names nothing."""
     import warnings
 
     from o3dskin.rig import UnreliableCorrespondenceWarning, rig
@@ -244,14 +244,14 @@ def test_doubtful_limb_named(tpl):
     good = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))
     assert good.doubtful_parts == [] and good.describe_doubts() == ""
     assert min(good.part_confidence[p] for p in ("head", "arm_l", "arm_r", "leg_l", "leg_r")) > 0.8
-    c = Generator(5).case(53, kind="remeshed", style="contact")
-    sh = clean(as_shape(c.points, c.faces))
-    cor = correspond(tpl, sh, seed=3)
+    c = Generator(0).case(9, kind="cloud", style="action")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=9)
     assert cor.reliable and cor.doubtful_parts == ["arm_r"]
     assert _region_err(tpl, cor, c.template_points[sh.index_map], ["upperarm_r", "lowerarm_r"]) > 0.05
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rig(as_shape(c.points, c.faces), tpl, seed=3)
+        rig(as_shape(c.points), tpl, seed=9)
     msgs = [str(w.message) for w in caught if issubclass(w.category, UnreliableCorrespondenceWarning)]
     assert len(msgs) == 1 and "the right arm (0." in msgs[0], msgs
 
@@ -324,12 +324,35 @@ def test_misplaced_head_tip_dropped(tpl):
 def test_chosen_map_polished_from_the_target_side(tpl):
     """A cloud walk frame (two holes) whose right foot gives no tip, so its leg has no ring pairs: pulled toward
     the target where that has no data for it, the template slid and its whole map sat 4 cm too high (4.6 cm mean
-    error). The chosen registration's last steps pair target points with the template only."""
+    error). The chosen registration's last steps, converged with little damping and at the end pairing target
+    points with the template only, bring it to 1.0 cm (1.1 cm with two-way pairs throughout; the one-way steps'
+    own effect is tested in test_fitting)."""
     c = Generator(0).case(5, kind="cloud", style="walk")
     sh = clean(as_shape(c.points))
     cor = correspond(tpl, sh, seed=5)
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.035, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_chosen_map_converged_with_little_damping(tpl):
+    """A cloud in an action pose: the refinement stops well short of its optimum (4.2 cm mean error with only the
+    last one-way steps); converged with the bone rotations damped far less once the labelling is chosen, 1.7 cm."""
+    c = Generator(0).case(3, kind="cloud", style="action")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=3)
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_doubtful_map_without_relatives_looks_at_the_next_labelling(tpl):
+    """A remeshed walk frame with the feet together: both feet dropped, so no facing relatives, and both of the
+    best screened labellings face backwards (36 cm); the doubtful map's second opinion also looks at the next
+    screened labelling, which faces the right way."""
+    c = Generator(7).case(5, kind="remeshed", style="walk")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh, seed=5)
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.05, f"mean {e.mean() * 100:.1f} cm"
 
 
 def _region_err(tpl, cor, gt, bones):

@@ -153,3 +153,31 @@ def test_pairs_one_way_are_the_target_side_of_both_ways():
     np.testing.assert_array_equal(v1, v2[: len(v1)])
     np.testing.assert_array_equal(t1, t2[: len(t1)])
     np.testing.assert_array_equal(n1, n2[: len(n1)])
+
+
+def test_one_way_steps_leave_a_part_without_data_where_it_is():
+    """A target that is the template with its left hand cut off (a hole in a scan, a hand fused with the body),
+    registered from the truth: two-way pairs pull the hand's vertices to the nearest target points (the forearm's
+    end) and bend it; target -> template pairs only leave it where it is."""
+    from o3dskin.geometry import vertex_normals
+
+    tpl = load_template()
+    n = tpl.n_vertices
+    names = tpl.skeleton.names
+    fingers = ("hand", "thumb", "index", "middle", "ring", "pinky")
+    hand_bones = [i for i, nm in enumerate(names) if nm.endswith("_l") and any(k in nm for k in fingers)]
+    hand = np.isin(np.asarray(tpl.weights.argmax(1)).ravel(), hand_bones)
+    assert hand.sum() > 500
+    Phi = np.linalg.qr(np.random.default_rng(0).normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    P, Pn = tpl.vertices[~hand], vertex_normals(tpl.vertices, tpl.faces)[~hand]
+    off = {}
+    for both_ways in (True, False):
+        reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, P, Pn, shape_basis=Phi,
+                              shape_evals=np.ones(6))
+        Rw, trans = np.tile(np.eye(3), (tpl.skeleton.n_bones, 1, 1)), np.zeros(3)
+        for _ in range(6):
+            Rw, trans, _ = reg.step(Rw, trans, 0.03, 0.5, lam_pose=1e-6, solve_shape=True, lam_shape=1e-3,
+                                    solve_scale=True, shape_prior=1e-3, both_ways=both_ways)
+        off[both_ways] = np.linalg.norm(reg.posed(Rw, trans)[0][:n] - tpl.vertices, axis=1)[hand].mean()
+    assert off[True] > 0.004  # pulled by the pairs from the template side
+    assert off[False] < 1e-6
