@@ -14,6 +14,13 @@ def _err(cor, truth):
     return np.linalg.norm(cor.template_points - truth, axis=1)
 
 
+def _case_err(tpl, gen_seed, i, kind, style):
+    """Mean map error (m) of the generator's case ``i`` (``correspond`` seeded with ``i``)."""
+    c = Generator(gen_seed).case(i, kind=kind, style=style)
+    sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
+    return float(_err(correspond(tpl, sh, seed=i), c.template_points[sh.index_map]).mean())
+
+
 def test_template_onto_itself_is_identity(tpl):
     sh = clean(as_shape(tpl.vertices, tpl.faces))
     cor = correspond(tpl, sh)
@@ -327,32 +334,23 @@ def test_chosen_map_polished_from_the_target_side(tpl):
     error). The chosen registration's last steps, converged with little damping and at the end pairing target
     points with the template only, bring it to 1.0 cm (1.1 cm with two-way pairs throughout; the one-way steps'
     own effect is tested in test_fitting)."""
-    c = Generator(0).case(5, kind="cloud", style="walk")
-    sh = clean(as_shape(c.points))
-    cor = correspond(tpl, sh, seed=5)
-    e = _err(cor, c.template_points[sh.index_map])
-    assert e.mean() < 0.035, f"mean {e.mean() * 100:.1f} cm"
+    e = _case_err(tpl, 0, 5, "cloud", "walk")
+    assert e < 0.035, f"mean {e * 100:.1f} cm"
 
 
 def test_chosen_map_converged_with_little_damping(tpl):
     """A cloud in an action pose: the refinement stops well short of its optimum (4.2 cm mean error with only the
     last one-way steps); converged with the bone rotations damped far less once the labelling is chosen, 1.7 cm."""
-    c = Generator(0).case(3, kind="cloud", style="action")
-    sh = clean(as_shape(c.points))
-    cor = correspond(tpl, sh, seed=3)
-    e = _err(cor, c.template_points[sh.index_map])
-    assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
+    e = _case_err(tpl, 0, 3, "cloud", "action")
+    assert e < 0.025, f"mean {e * 100:.1f} cm"
 
 
 def test_doubtful_map_without_relatives_looks_at_the_next_labelling(tpl):
     """A remeshed walk frame with the feet together: both feet dropped, so no facing relatives, and both of the
     best screened labellings face backwards (36 cm); the doubtful map's second opinion also looks at the next
     screened labelling, which faces the right way."""
-    c = Generator(7).case(5, kind="remeshed", style="walk")
-    sh = clean(as_shape(c.points, c.faces))
-    cor = correspond(tpl, sh, seed=5)
-    e = _err(cor, c.template_points[sh.index_map])
-    assert e.mean() < 0.05, f"mean {e.mean() * 100:.1f} cm"
+    e = _case_err(tpl, 7, 5, "remeshed", "walk")
+    assert e < 0.05, f"mean {e * 100:.1f} cm"
 
 
 def _region_err(tpl, cor, gt, bones):
