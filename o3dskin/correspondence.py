@@ -449,8 +449,8 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
 
 _ANCHOR_WEIGHT = 0.1  # weight of the ring anchors in the hypotheses' registrations (none in the refinement)
 _ENERGY_WEIGHT = 1e-3  # metres of surface residual per rad^2 of pose (sum over bones): the hypotheses' tie-break
+# the refinement's Gauss-Newton steps: (max pair distance, min cos of the normals, pairs both ways)
 _REFINE = ((0.03, 0.5, True), (0.02, 0.6, True), (0.02, 0.6, True)) + ((0.015, 0.6, True),) * 7
-# (max pair distance, min cos, pairs both ways) per Gauss-Newton step
 _LAM_SHAPE_FINAL = 1e-3
 # the refinement's damping of the bone rotations (the hypotheses' registrations use 1e-3): less lets the small
 # bones (fingers, toes, neck) follow the surface once the labelling is settled
