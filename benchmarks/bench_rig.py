@@ -113,9 +113,10 @@ def run_case(template, case, shape, corr, weights, ref_tpl, ref_raw):
         out["modes"][mode] = dict(mean=float(e.mean()), p95=float(np.percentile(e, 95)), raw_mean=float(er.mean()),
                                   raw_p95=float(np.percentile(er, 95)), twist=info["mean_twist_deg"],
                                   twist_seed=seed_info["mean_twist_deg"], fit=info["rms_mm"], time=dt, rest=rest)
-    # rig()'s own path: the same joints, no surface markers, started from the correspondence's pose
+    # rig()'s own path: the same joints and surface markers, started from the correspondence's pose
     trans0 = J[0] - scaled_rest_joints(template.skeleton, J)[0]
-    pose, trans, info = recover_rest_pose(template, J, mode="schedule", init=(np.asarray(corr.pose), trans0))
+    pose, trans, info = recover_rest_pose(template, J, mode="schedule", init=(np.asarray(corr.pose), trans0),
+                                          markers=mk)
     rest, _ = unpose(shape.points, weights, template, pose, trans, joints=np.asarray(info.get("joints", J)))
     e = centred_error(rest, ref_tpl)
     out["rig"] = dict(mean=float(e.mean()), p95=float(np.percentile(e, 95)))

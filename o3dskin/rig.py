@@ -198,7 +198,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     from .correspondence import DOUBTFUL_PART_CONFIDENCE, RELIABLE_CONFIDENCE, correspond
     from .geometry import as_shape, clean, load_geometry
     from .restpose import recover_rest_pose, scaled_rest_joints, unpose
-    from .skeleton_transfer import transfer_skeleton
+    from .skeleton_transfer import surface_markers, transfer_skeleton
     from .template import Template, load_template
     from .weights import METHODS, transfer_weights
 
@@ -242,7 +242,9 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     # start from the registration's pose; its translation is re-expressed for the fit's bone-length-scaled
     # skeleton (the registration's own is in the frame of its global scale)
     trans0 = joints[0] - scaled_rest_joints(tpl.skeleton, joints)[0]
-    pose, trans, info = recover_rest_pose(tpl, joints, mode=rest_mode, init=(corr.pose, trans0))
+    # surface markers (the target grouped by the template region it maps to) pin the twists the joints leave free
+    markers = surface_markers(tpl, shape.points, corr)
+    pose, trans, info = recover_rest_pose(tpl, joints, mode=rest_mode, init=(corr.pose, trans0), markers=markers)
     # the fitted joints: the weightless placement handle (game_engine's floor "Root") then agrees with the pose
     joints = np.asarray(info.get("joints", joints))
     rest_points, rest_joints = unpose(shape.points, W, tpl.skeleton, pose, trans, joints=joints)
