@@ -35,20 +35,21 @@ def gt_correspondence(case, shape, template) -> Correspondence:
                           _template=template, _target=shape)
 
 
-def corr_key(shape, seed: int) -> str:
+def corr_key(shape, seed: int, shared_topology: bool = True) -> str:
     h = hashlib.sha1(_CODE)
     h.update(np.ascontiguousarray(shape.points).tobytes())
     h.update(np.ascontiguousarray(shape.faces).tobytes())
-    h.update(str(seed).encode())
+    h.update(str(seed).encode() + (b"" if shared_topology else b"-general"))
     return h.hexdigest()[:20]
 
 
-def auto_correspondence(template, shape, seed: int, cache: Path | None) -> Correspondence:
-    """correspond() with a disk cache (``info['t_total']`` is the uncached run's time)."""
+def auto_correspondence(template, shape, seed: int, cache: Path | None, shared_topology: bool = True) -> Correspondence:
+    """correspond() with a disk cache (``info['t_total']`` is the uncached run's time); ``shared_topology=False``:
+    the automatic map even for targets with the template's triangulation."""
     path = None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
-        path = cache / f"corr-{corr_key(shape, seed)}.npz"
+        path = cache / f"corr-{corr_key(shape, seed, shared_topology)}.npz"
         if path.exists():
             with np.load(path, allow_pickle=False) as z:
                 fields = {k: z[k] for k in CORR_FIELDS}
@@ -57,7 +58,7 @@ def auto_correspondence(template, shape, seed: int, cache: Path | None) -> Corre
                 corr.info = {"t_total": float(z["t_total"]), "cached": True}
             return corr
     t0 = time.perf_counter()
-    corr = correspond(template, shape, seed=seed)
+    corr = correspond(template, shape, seed=seed, shared_topology=shared_topology)
     dt = time.perf_counter() - t0
     corr.info.setdefault("t_total", dt)
     if path is not None:

@@ -4,6 +4,7 @@
     python benchmarks/bench_correspondence.py [--n 12] [--seed 0]
     python benchmarks/bench_correspondence.py --million      # one 1M-point cloud: time and peak memory
     python benchmarks/bench_correspondence.py --wide         # 36 more hard cases: other seeds, contact/action/walk
+    python benchmarks/bench_correspondence.py --general      # same-topology targets through the automatic map too
     python benchmarks/bench_correspondence.py --sparse       # the main set's clouds with 3k and 8k points (sparse scans)
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
@@ -29,6 +30,9 @@ def main():
     ap.add_argument("--wide", action="store_true",
                     help="36 other hard cases instead: seeds 0-5 (other cases than the main set's), self-contact clouds of 20k and 40k points, "
                          "action and walk clouds, remeshed self-contact and action")
+    ap.add_argument("--general", action="store_true",
+                    help="the automatic map even for targets with the template's triangulation (same-topology "
+                         "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--sparse", action="store_true",
                     help="the main set's --n point-cloud cases instead, sampled with 3000 and with 8000 points")
     a = ap.parse_args()
@@ -46,12 +50,12 @@ def main():
         plan = [(a.seed, i, kind, styles[i % len(styles)], None, i) for kind in ("same", "remeshed", "cloud")
                 for i in range(a.n)]
     rows = []
-    correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))  # warm the template's cached spectral data
+    correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)  # warm the template's cached spectral data
     for seed, i, kind, style, npts, cseed in plan:
         c = Generator(seed).case(i, kind=kind, style=style, n_points=npts)
         t0 = time.perf_counter()
         sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
-        cor = correspond(tpl, sh, seed=cseed)
+        cor = correspond(tpl, sh, seed=cseed, shared_topology=not a.general)
         dt = time.perf_counter() - t0
         gt = c.template_points[sh.index_map]
         e = np.linalg.norm(cor.template_points - gt, axis=1)
@@ -77,7 +81,7 @@ def million(tpl, seed: int) -> None:
     import resource
 
     c = Generator(seed).case(0, kind="cloud", style="action", n_points=1_000_000)
-    correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))  # template caches
+    correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)  # template caches
     t0 = time.perf_counter()
     sh = clean(as_shape(c.points, None))
     t1 = time.perf_counter()

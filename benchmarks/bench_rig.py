@@ -315,6 +315,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--no-auto", action="store_true", help="skip correspond(): GT map only")
+    ap.add_argument("--general", action="store_true",
+                    help="the automatic map even for targets with the template's triangulation (same-topology "
+                         "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--cache", default=None, help="correspondence cache folder ('' = no cache)")
     ap.add_argument("--dump", default=None, help="also write the per-target numbers as JSON")
     ap.add_argument("--write", default=None, help="write the tables into this markdown file")
@@ -345,7 +348,7 @@ def main(argv=None):
                 if mp == "GT":
                     corr, W = gt_correspondence(c, sh, tpl), c.weights[idx]
                 else:
-                    corr = auto_correspondence(tpl, sh, i, cache)
+                    corr = auto_correspondence(tpl, sh, i, cache, shared_topology=not a.general)
                     W = transferred_weights(tpl, sh, corr)
                 res = run_case(tpl, c, sh, corr, W, ref_tpl, ref_raw)
                 res["map_mm"] = float(np.linalg.norm(corr.template_points - c.template_points[idx], axis=1).mean()

@@ -207,6 +207,9 @@ def main(argv=None):
     ap.add_argument("--k", type=int, default=50, help="eigenfunctions of the bases")
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--no-auto", action="store_true", help="skip correspond(): GT map only")
+    ap.add_argument("--general", action="store_true",
+                    help="the automatic map even for targets with the template's triangulation (same-topology "
+                         "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--cache", default=None, help="correspondence cache folder ('' = no cache)")
     ap.add_argument("--write", default=None, help="write the table into this markdown file")
     ap.add_argument("--time60k", action="store_true", help="only time the transfer on a 60k-point cloud")
@@ -236,7 +239,8 @@ def main(argv=None):
             rest = c.rest_points[sh.index_map]
             bS = compute_basis(sh, k=a.k)
             for mp in maps:
-                corr = gt_correspondence(c, sh, tpl) if mp == "GT" else auto_correspondence(tpl, sh, i, cache)
+                corr = gt_correspondence(c, sh, tpl) if mp == "GT" else \
+                    auto_correspondence(tpl, sh, i, cache, shared_topology=not a.general)
                 res = run_methods(tpl, sh, corr, W_gt, bT, bS, rest, hands, torso)
                 results.append(dict(kind=kind, map=mp, style=c.style, i=i, res=res))
                 msg = "  ".join(f"{r} {res[r]['mse_mean'] * 100:.3f}/{res[r]['mse_max'] * 100:.2f}" for r in ROWS)

@@ -22,6 +22,8 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
    registration started from the principal axes alone. The best explained target (mean confidence) wins;
 6. the winner's registration gets a few last steps pairing target points with the template only (no template
    vertex pulled into a hole of the scan), and the target is embedded again.
+
+A mesh that shares the template's triangulation skips all of it: its vertex i is the template's vertex i.
 """
 from __future__ import annotations
 
@@ -289,8 +291,9 @@ class Correspondence:
         confidence: (n,) in [0, 1] (distance and normal agreement with the registered template).
         pose, trans: the template pose that registers it onto the target (library convention).
         adapted_vertices: (n_template, 3) the template's rest shape adapted to the target's body during
-            registration: posing it with ``pose``/``trans`` and the template's joints, then multiplying by
-            ``scale`` (about the origin), overlays the target.
+            registration: posing it with ``pose``/``trans`` and its own joints (the template's joint regressor,
+            :func:`o3dskin.skeleton_transfer.joint_regressor`, applied to it), then multiplying by ``scale`` (about
+            the origin), overlays the target.
         scale: global size of the target relative to the template (see ``adapted_vertices``).
         registered_vertices, registered_joints: (n_template, 3), (B, 3) the registered template (adapted shape,
             posed, scaled) and its joints, in the target's frame.
@@ -786,9 +789,82 @@ def _similarity(A: np.ndarray, B: np.ndarray):
     return s, R, cb - s * R @ ca
 
 
+# a target that shares the template's triangulation is taken vertex for vertex when its vertices, posed onto by
+# the template's own, sit within this fraction of the body's size (median; a mirrored copy or an unrelated shape
+# with the same faces sits 10+ cm off) and its surface faces outward like the template's
+_KNOWN_MAP_MAX_RESIDUAL = 0.02
+_KNOWN_MAP_PAIRS = 3000  # vertex pairs the pose and body shape are fitted to
+
+
+def _shares_triangulation(template: Template, shape) -> bool:
+    """Whether the cleaned target is a mesh with the template's own vertices and triangles (any positions)."""
+    F = getattr(shape, "faces", None)
+    return (bool(getattr(shape, "is_mesh", False)) and len(shape.points) == template.n_vertices
+            and F is not None and F.shape == template.faces.shape and np.array_equal(F, template.faces))
+
+
+def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b - a, c - a)).sum() / 6.0)
+
+
+def _known_map(template, shape, reg, info, seed, t0, k):
+    """The correspondence of a target sharing the template's triangulation: vertex i is template vertex i
+    (confidence 1), the registration fitted to those pairs gives pose, scale and the body-adapted rest shape.
+    ``None`` when the shared triangulation does not carry the template's body (mirrored, or another shape)."""
+    import time
+
+    from .fitting import bone_rotations, relative_from_world
+    from .skeleton import matrix_to_axis_angle
+    from .synth import _vertex_bary, _vertex_triangles
+
+    V, F, P = template.vertices, template.faces, shape.points
+    nv = len(V)
+    diag = float(np.linalg.norm(P.max(0) - P.min(0)))
+    if np.sign(_signed_volume(P, F)) != np.sign(_signed_volume(V, F)):
+        info["shared_triangulation"] = "not used: the target's surface faces inward (a mirrored copy?)"
+        return None
+    ids = np.sort(np.random.default_rng(seed + 6).choice(nv, min(nv, _KNOWN_MAP_PAIRS), replace=False))
+    # every bone's rotation straight from its points (any pose), then pose, size and translation on the pairs
+    s0, R, t = _similarity(V[ids], P[ids])
+    Rw = bone_rotations(template.weights, V, P, template.parents, root_rotation=R)
+    j0 = template.joints[0]
+    reg.c[:] = 0.0
+    reg.scale = s0
+    trans = t / s0 - j0 + R @ j0
+    for max_d in (0.3, 0.1, 0.05):
+        Rw, trans, _ = reg.step(Rw, trans, max_d, -1.0, lam_pose=_LAM_POSE_FINAL, pairs=(ids, P[ids]),
+                                solve_scale=True)
+    dist = np.linalg.norm(reg.posed(Rw, trans, ids)[0] - P[ids], axis=1)
+    res = float(np.median(dist)) / max(diag, 1e-12)
+    info["shared_triangulation_residual"] = res
+    if res > _KNOWN_MAP_MAX_RESIDUAL:
+        info["shared_triangulation"] = f"not used: posed onto its own vertices the template is {res:.3f} of the " \
+                                       "body's size off"
+        return None
+    # the body shape (free-form and the shape model) and the pose, on the fixed pairs
+    for max_d in (0.05, 0.02, 0.01, 0.01):
+        Rw, trans, _ = reg.step(Rw, trans, max_d, -1.0, lam_pose=_LAM_POSE_FINAL, pairs=(ids, P[ids]),
+                                solve_shape=True, lam_shape=_LAM_SHAPE_FINAL, solve_scale=True,
+                                shape_prior=_SHAPE_PRIOR_FINAL, morph_prior=_MORPH_PRIOR)
+    _, _, G = reg.posed(Rw, trans, ids[:1])
+    tri = _vertex_triangles(F, nv)
+    bary = _vertex_bary(F, tri, nv)
+    info.update(shared_triangulation="used: vertex i of the target is vertex i of the template", hypothesis=-1,
+                scale=reg.scale, mean_confidence=1.0, judged_confidence=1.0,
+                registration_rms=float(np.sqrt(np.mean(np.sum((reg.posed(Rw, trans, ids)[0] - P[ids]) ** 2, 1)))))
+    info["t_total"] = time.perf_counter() - t0
+    poses = matrix_to_axis_angle(relative_from_world(template.skeleton.parents, Rw))
+    return Correspondence(C=None, p2p=np.arange(nv), template_tri=tri, template_bary=bary, confidence=np.ones(nv),
+                          pose=poses, trans=trans, template_points=V.copy(), info=info,
+                          adapted_vertices=reg.rest_vertices().copy(), scale=reg.scale,
+                          registered_vertices=P.copy(), registered_joints=reg.scale * G[:, :3, 3], k=int(k),
+                          _template=template, _target=shape)
+
+
 def correspond(template: Template, target, *, k: int = 50, landmarks=None, refine: bool = True, seed: int = 0,
                max_basis_points: int = 6000, n_hypotheses: int = 2, n_registrations: int = 2,
-               progress=None) -> Correspondence:
+               shared_topology: bool = True, progress=None) -> Correspondence:
     """Automatic correspondence between ``template`` and ``target`` (a cleaned :class:`o3dskin.geometry.Shape`,
     or anything :func:`o3dskin.geometry.as_shape` accepts, which is then cleaned).
 
@@ -809,6 +885,11 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
 
     ``landmarks``: optional (m, 2) integer pairs (template vertex, target point index) that are trusted; they
     join the ring pairs with a high weight.
+
+    ``shared_topology``: a mesh with the template's own vertices and triangles (a copy of it re-posed,
+    re-shaped or moved, as exported by MakeHuman) is mapped vertex for vertex, with only the registration fitted
+    to those pairs (``info["shared_triangulation"]`` says whether it was, or why not: a mirrored copy or another
+    body under the same triangles gets the automatic map). ``False``: always the automatic map.
     """
     from .basis import _blas_single_thread
 
@@ -816,11 +897,11 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
     with _blas_single_thread():
         return _correspond(template, target, k=k, landmarks=landmarks, refine=refine, seed=seed,
                            max_basis_points=max_basis_points, n_hypotheses=n_hypotheses,
-                           n_registrations=n_registrations, progress=progress)
+                           n_registrations=n_registrations, shared_topology=shared_topology, progress=progress)
 
 
 def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_points, n_hypotheses, n_registrations,
-                progress):
+                shared_topology, progress):
     import time
 
     from .fitting import relative_from_world, world_from_relative
@@ -828,7 +909,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     from .skeleton import axis_angle_to_matrix, matrix_to_axis_angle
 
     t0 = time.perf_counter()
-    shape = target if isinstance(target, Shape) else clean(as_shape(target))
+    # a Shape that was never cleaned (no normals) is cleaned like any other input
+    shape = target if isinstance(target, Shape) and target.normals is not None else clean(as_shape(target))
     P = shape.points
     n = len(P)
     nrm = shape.normals
@@ -840,6 +922,37 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             raise ValueError(f"landmarks: template indices must be < {template.n_vertices} and target indices < {n}")
     td = _template_data(template)
     info: dict = {}
+    V = template.vertices
+    nv = len(V)
+    skel = template.skeleton
+    j0 = template.joints[0]
+    K = SHAPE_K
+    from .skeleton_transfer import joint_regressor
+
+    sm = template.shape_model
+    reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
+                          shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
+                          joint_regressor=joint_regressor(template),
+                          morph_basis=None if sm is None else sm.vertices, morph_joints=None if sm is None else sm.joints)
+
+    def fit(r, ids, tgt):
+        """Similarity, then LBS pose + scale on fixed pairs (registration ``r``, a private copy); returns
+        (Rw, trans, scale, pair distances)."""
+        s0, R, t = _similarity(r.V[ids], tgt)
+        poses = np.zeros((skel.n_bones, 3))
+        poses[0] = matrix_to_axis_angle(R)
+        r.c[:] = 0.0
+        r.scale = s0
+        poses, trans = r.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
+                                   solve_scale=True)
+        Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
+        return Rw, trans, r.scale, np.linalg.norm(r.posed(Rw, trans, ids)[0] - tgt, axis=1)
+
+    if shared_topology and _shares_triangulation(template, shape):
+        # ---- 0. the template's own triangulation (a copy re-posed, re-shaped, moved): vertex i is vertex i
+        out = _known_map(template, shape, reg, info, seed, t0, k)
+        if out is not None:
+            return out
     # ---- 1. geodesic extremities and their labellings
     Ps, Fs, ms, geoS = _geodesic_domain(shape, max_basis_points, seed)
     tipS, fieldsS = geodesic_tips(geoS, len(Ps), 6, seed=seed)
@@ -868,32 +981,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     tipS, fieldsS = np.array(tipS), np.array(fieldsS)
     info["t_geodesics"] = time.perf_counter() - t0
     # ---- 2. ring pairs and a pose fit per labelling
-    V = template.vertices
-    nv = len(V)
-    skel = template.skeleton
-    j0 = template.joints[0]
-    K = SHAPE_K
-    from .skeleton_transfer import joint_regressor
-
-    sm = template.shape_model
-    reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
-                          shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
-                          joint_regressor=joint_regressor(template),
-                          morph_basis=None if sm is None else sm.vertices, morph_joints=None if sm is None else sm.joints)
-
-    def fit(r, ids, tgt):
-        """Similarity, then LBS pose + scale on fixed pairs (registration ``r``, a private copy); returns
-        (Rw, trans, scale, pair distances)."""
-        s0, R, t = _similarity(r.V[ids], tgt)
-        poses = np.zeros((skel.n_bones, 3))
-        poses[0] = matrix_to_axis_angle(R)
-        r.c[:] = 0.0
-        r.scale = s0
-        poses, trans = r.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
-                                   solve_scale=True)
-        Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
-        return Rw, trans, r.scale, np.linalg.norm(r.posed(Rw, trans, ids)[0] - tgt, axis=1)
-
     def pair_fit(item):
         """One labelling: its ring pairs, the pose fit to them, unusable limbs dropped."""
         h, perm = item

@@ -29,6 +29,30 @@ def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None, with_trans
     return R, cb - R @ ca
 
 
+def bone_rotations(weights: sp.spmatrix, X: np.ndarray, Y: np.ndarray, parents: np.ndarray,
+                   root_rotation: np.ndarray | None = None, min_weight: float = 1e-3) -> np.ndarray:
+    """(B, 3, 3) world rotation of every bone taking the rest points ``X`` to their posed copies ``Y`` (known
+    pairs): one weighted Kabsch per bone, batched, each point weighing by its squared skinning weight; a bone that
+    moves (almost) no point takes its parent's rotation (a root: ``root_rotation``, default identity)."""
+    W = sp.csr_matrix(weights, dtype=np.float64)
+    W = W.multiply(W).tocsc()  # (n, B): the points a bone dominates count most
+    tot = np.asarray(W.sum(0)).ravel()
+    use = tot > min_weight
+    Wt = W.T.tocsr()
+    safe = np.where(use, tot, 1.0)[:, None]
+    cx, cy = (Wt @ X) / safe, (Wt @ Y) / safe
+    H = (Wt @ (X[:, :, None] * Y[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3) / safe[:, :, None] \
+        - cx[:, :, None] * cy[:, None, :]
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.transpose(Vt, (0, 2, 1)) @ np.transpose(U, (0, 2, 1))))
+    D = np.tile(np.eye(3), (len(H), 1, 1))
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = np.transpose(Vt, (0, 2, 1)) @ D @ np.transpose(U, (0, 2, 1))
+    for b in np.flatnonzero(~use):  # parents come first: a chain of weightless bones inherits down
+        R[b] = R[parents[b]] if parents[b] >= 0 else (np.eye(3) if root_rotation is None else root_rotation)
+    return R
+
+
 def minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking direction a to direction b (no twist)."""
     a = a / np.linalg.norm(a)

@@ -181,7 +181,7 @@ def registered_joints(template, corr) -> np.ndarray:
 
 
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,
-        rest_mode: str = "schedule", skeleton_method: str = "functional") -> RiggedTarget:
+        rest_mode: str = "schedule", skeleton_method: str = "functional", shared_topology: bool = True) -> RiggedTarget:
     """Rig ``target`` (a path, an Open3D mesh / point cloud, an (n, 3) array, (points, faces), a Shape) with
     ``template`` (default: the embedded MakeHuman body with the game_engine rig).
 
@@ -190,6 +190,8 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     the lowest joint errors of the three in docs/benchmarks_rig.md, ~0.5 s on a 60k-point cloud), ``p2p`` (the
     regressor through the point-to-point map) or ``registration`` (the registered, body-adapted template's own
     joints: free, but they follow the template's smooth shape rather than the target's surface).
+    ``shared_topology``: a mesh with the template's own vertices and triangles is mapped vertex for vertex
+    (:func:`o3dskin.correspondence.correspond`); ``False``: the automatic map for it too.
     ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
     registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`),
     or one whose head, arm or leg it explains poorly (``doubtful_parts``), raises an
@@ -219,7 +221,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
         raw = as_shape(target)
     shape = clean(raw)
     step(1)
-    corr = correspond(tpl, shape, landmarks=landmarks, seed=seed)
+    corr = correspond(tpl, shape, landmarks=landmarks, seed=seed, shared_topology=shared_topology)
     doubts = corr.describe_doubts()
     advice = "check the result (o3dskin render / view) or pass landmarks"
     if not corr.reliable:

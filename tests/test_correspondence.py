@@ -6,7 +6,10 @@ from scipy.spatial import cKDTree
 
 from o3dskin.correspondence import SheetGeodesics, correspond, orientation_score
 from o3dskin.geometry import as_shape, clean, vertex_normals
+from o3dskin.lbs import lbs
 from o3dskin.posing import PoseSampler
+from o3dskin.skeleton import forward_kinematics
+from o3dskin.skeleton_transfer import joint_regressor
 from o3dskin.synth import Generator
 
 
@@ -21,10 +24,14 @@ def _case_err(tpl, gen_seed, i, kind, style):
     return float(_err(correspond(tpl, sh, seed=i), c.template_points[sh.index_map]).mean())
 
 
-def test_template_onto_itself_is_identity(tpl):
+@pytest.mark.parametrize("shared", [True, False], ids=["vertex-for-vertex", "automatic"])
+def test_template_onto_itself_is_identity(tpl, shared):
     sh = clean(as_shape(tpl.vertices, tpl.faces))
-    cor = correspond(tpl, sh)
+    cor = correspond(tpl, sh, shared_topology=shared)
     e = _err(cor, tpl.vertices[sh.index_map])
+    assert cor.info.get("shared_triangulation", "").startswith("used") == shared
+    if shared:
+        assert e.max() < 1e-12 and np.array_equal(cor.p2p, np.arange(tpl.n_vertices))
     assert e.mean() < 0.01 and np.percentile(e, 90) < 0.02
     assert cor.p2p.shape == (sh.n_points,) and cor.confidence.shape == (sh.n_points,)
     np.testing.assert_allclose(cor.template_bary.sum(1), 1.0, atol=1e-9)
@@ -44,15 +51,57 @@ def test_mirrored_target_is_not_flipped(tpl):
 
 
 def test_reposed_copy(tpl):
+    """The automatic map of a re-posed, turned, moved copy (its shared triangulation ignored)."""
     rng = np.random.default_rng(1)
     poses = PoseSampler(tpl.skeleton).sample(rng, "raised")
     poses[0] = [0.0, 2.0, 0.0]  # any yaw
     P = tpl.pose(poses, [0.4, 0.1, -0.3]).astype(np.float64)
     sh = clean(as_shape(P, tpl.faces))
-    cor = correspond(tpl, sh)
+    cor = correspond(tpl, sh, shared_topology=False)
     e = _err(cor, tpl.vertices[sh.index_map])
     # measured: median 0.9 cm, mean 1.2 cm
     assert np.median(e) < 0.02 and e.mean() < 0.03, f"median {np.median(e) * 100:.1f} cm, mean {e.mean() * 100:.1f} cm"
+
+
+def test_shared_triangulation_is_mapped_vertex_for_vertex(tpl):
+    """A re-posed, re-shaped, turned and moved copy with the template's triangulation: the exact map, confidence
+    1, and a registration (pose, scale, rest shape) that overlays it to a few millimetres."""
+    c = Generator(0).case(3, kind="same", style="action")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh)
+    assert cor.info["shared_triangulation"].startswith("used")
+    assert _err(cor, c.template_points[sh.index_map]).max() < 1e-12
+    assert np.all(cor.confidence == 1.0) and cor.reliable and cor.doubtful_parts == []
+    assert np.abs(cor.registered_vertices - sh.points).max() == 0.0
+    # the body-adapted rest shape, posed on its own joints and scaled, lies on the target (measured: 2.1 mm rms;
+    # the automatic map's registration: 6.1 mm)
+    _, A = forward_kinematics(tpl.parents, joint_regressor(tpl) @ cor.adapted_vertices, cor.pose, cor.trans)
+    posed = cor.scale * lbs(cor.adapted_vertices, tpl.weights, A)
+    assert np.sqrt(np.mean(np.sum((posed - sh.points) ** 2, 1))) < 0.005
+    assert np.linalg.norm(cor.registered_joints - c.joints, axis=1).mean() < 0.015
+    # a Shape never cleaned (no normals) is cleaned first, not failed on
+    assert correspond(tpl, as_shape(c.points, c.faces)).info["shared_triangulation"].startswith("used")
+
+
+def test_shared_triangulation_not_taken_for_another_body(tpl, monkeypatch):
+    """The template's triangles on vertices relabelled by its mirror map (the body's own surface, each vertex where
+    its mirror twin was: taken vertex for vertex, left would be right) face inward: the automatic map is used, and
+    it is not flipped. A copy that its own vertices cannot pose onto closely enough is not taken either."""
+    import o3dskin.correspondence as corr_mod
+
+    import dataclasses
+
+    sh = clean(as_shape(tpl.vertices[tpl.mirror], tpl.faces))
+    assert not np.array_equal(sh.faces, tpl.faces)  # cleaning turns the triangles outward: not shared any more
+    sh = dataclasses.replace(sh, faces=tpl.faces)  # a cleaned Shape whose triangles were put back
+    cor = correspond(tpl, sh)
+    assert cor.info["shared_triangulation"].startswith("not used")
+    e = _err(cor, tpl.vertices[tpl.mirror])
+    assert np.median(e) < 0.01 and np.mean(_err(cor, tpl.vertices) < e) < 0.05
+    monkeypatch.setattr(corr_mod, "_KNOWN_MAP_MAX_RESIDUAL", 0.0)
+    cor = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))
+    assert cor.info["shared_triangulation"].startswith("not used: posed onto its own vertices")
+    assert "facing_test" in cor.info or "hypothesis_0_pairs" in cor.info  # the automatic map ran
 
 
 def test_point_cloud_of_a_known_case(tpl):
@@ -125,10 +174,11 @@ def test_scaled_turned_copy_finds_its_size(tpl):
     R = axis_angle_to_matrix(np.array([0.0, 2.5, 0.0]))
     V = 1.25 * tpl.vertices @ R.T + [1.0, 0.2, -3.0]
     sh = clean(as_shape(V, tpl.faces))
-    cor = correspond(tpl, sh)
-    e = _err(cor, tpl.vertices[sh.index_map])
-    assert e.mean() < 0.01, f"mean {e.mean() * 100:.1f} cm"
-    assert abs(cor.scale - 1.25) < 0.03
+    for shared in (False, True):
+        cor = correspond(tpl, sh, shared_topology=shared)
+        e = _err(cor, tpl.vertices[sh.index_map])
+        assert e.mean() < 0.01, f"mean {e.mean() * 100:.1f} cm"
+        assert abs(cor.scale - 1.25) < 0.03, (shared, cor.scale)
 
 
 def test_geodesic_rings_are_averages(tpl):
@@ -248,7 +298,7 @@ def test_doubtful_limb_named(tpl):
 
     from o3dskin.rig import UnreliableCorrespondenceWarning, rig
 
-    good = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)))
+    good = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)
     assert good.doubtful_parts == [] and good.describe_doubts() == ""
     assert min(good.part_confidence[p] for p in ("head", "arm_l", "arm_r", "leg_l", "leg_r")) > 0.8
     c = Generator(0).case(9, kind="cloud", style="action")
@@ -272,18 +322,18 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     poses = PoseSampler(tpl.skeleton).sample(rng, "relaxed")
     P = tpl.pose(poses, [0.1, 0.0, 0.2]).astype(np.float64)
     sh = clean(as_shape(P, tpl.faces))
-    base = correspond(tpl, sh)
+    base = correspond(tpl, sh, shared_topology=False)
     assert "second_opinion" not in base.info
     monkeypatch.setattr(corr_mod, "_SECOND_OPINION_BELOW", 1.01)
     monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 1.01)
-    cor = correspond(tpl, sh)  # every alternative refined in full
+    cor = correspond(tpl, sh, shared_topology=False)  # every alternative refined in full
     so = cor.info["second_opinion"]
     n_alt = (len(so) - 1) // 2
     assert n_alt >= 1 and cor.info["judged_confidence"] == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
     e = _err(cor, tpl.vertices[sh.index_map])
     assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
     monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 0.0)
-    quick = correspond(tpl, sh)  # a doubtful map: the alternatives registered, one refined only if it explains more
+    quick = correspond(tpl, sh, shared_topology=False)  # a doubtful map: the alternatives registered, one refined only if it explains more
     assert "second_opinion" in quick.info
     assert quick.mean_confidence >= base.mean_confidence - 1e-9
     assert _err(quick, tpl.vertices[sh.index_map]).mean() < 0.02

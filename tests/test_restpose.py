@@ -46,6 +46,20 @@ def test_posed_template_copy_recovers_pose(tpl, gen):
     assert np.linalg.norm(G[:, :3, 3] - c.joints, axis=1)[sk].max() < 1e-3
 
 
+def test_rig_of_posed_template_copy_recovers_pose(tpl, gen):
+    """rig() end to end (automatic correspondence: the copy shares the template's triangulation) on a posed,
+    turned, moved copy of the template: joints and rest points < 1 mm (measured 0.00 and 0.32 mm)."""
+    from o3dskin.geometry import as_shape
+    from o3dskin.rig import rig
+
+    c = gen.case(1, kind="same", shape={})
+    r = rig(as_shape(c.points, c.faces), tpl)
+    sk = skinned_bones(tpl)
+    assert np.linalg.norm(r.joints - c.joints, axis=1)[sk].max() < 1e-3
+    assert np.linalg.norm(r.rest_points - c.rest_points, axis=1).max() < 1e-3
+    assert np.linalg.norm(r.rest_joints - c.rest_joints, axis=1)[sk].max() < 1e-3
+
+
 def test_unpose_round_trip_on_target_skeleton(tpl, gen):
     """Re-posing the rest points with (pose, trans) on the target's own skeleton gives the input back."""
     c = gen.case(4, kind="cloud")                        # another body shape, noisy scan

@@ -213,6 +213,19 @@ def test_refined_vs_coordinate_with_correspond(tpl, gen):
     assert e_r["mse_mean"] <= e_c["mse_mean"]
 
 
+def test_shared_triangulation_gives_the_template_weights(tpl, gen):
+    """Another body in an action pose with the template's triangulation, through the automatic correspondence
+    (mapped vertex for vertex): the refined default reproduces the weights, none rejected."""
+    from o3dskin.correspondence import correspond
+
+    c = gen.case(3, kind="same", style="action")
+    shape = clean(as_shape(c.points, c.faces))
+    corr = correspond(tpl, shape)
+    W, info = transfer_weights(tpl, shape, corr, "refined", return_info=True)
+    assert info["rejected"] == 0
+    assert abs(W - c.weights[shape.index_map]).max() < 1e-9
+
+
 def test_inpaint_partition_of_unity_and_constants():
     import open3d as o3d
 
