@@ -47,6 +47,7 @@ from o3dskin.fitting import core_joints, pose_from_joints  # noqa: E402
 from o3dskin.geometry import as_shape, clean  # noqa: E402
 from o3dskin.lbs import lbs  # noqa: E402
 from o3dskin.restpose import MODES, recover_rest_pose, scaled_rest_joints, twist_angles, unpose  # noqa: E402
+from o3dskin.rig import skeleton_joints  # noqa: E402
 from o3dskin.skeleton import Skeleton, forward_kinematics  # noqa: E402
 from o3dskin.skeleton_transfer import skinned_bones, surface_markers, transfer_skeleton  # noqa: E402
 from o3dskin.synth import Generator  # noqa: E402
@@ -97,7 +98,9 @@ def run_case(template, case, shape, corr, weights, ref_tpl, ref_raw):
     if getattr(corr, "registered_joints", None) is not None:  # the registration's own joints
         e = np.linalg.norm(np.asarray(corr.registered_joints) - case.joints, axis=1)[sk] * 1000.0
         out["registration"] = dict(mean=float(e.mean()), max=float(e.max()))
-    J = out["functional"]["J"]
+    J = skeleton_joints(template, shape, corr, "auto")  # rig()'s default joints carry the rest-pose stage
+    e = np.linalg.norm(J - case.joints, axis=1)[sk] * 1000.0
+    out["auto"] = dict(mean=float(e.mean()), max=float(e.max()))
     t0 = time.perf_counter()
     mk = surface_markers(template, shape.points, corr)
     t_mk = time.perf_counter() - t0
@@ -134,11 +137,11 @@ def transferred_weights(template, shape, corr):
 
 
 def table(results, maps) -> str:
-    lines = ["| kind | map | joints functional (rig default) mean / max (mm) | joints p2p mean / max (mm) | "
-             "joints registration mean / max (mm) | "
+    lines = ["| kind | map | joints rig default (auto) mean / max (mm) | joints functional mean / max (mm) | "
+             "joints p2p mean / max (mm) | joints registration mean / max (mm) | "
              + " | ".join(f"rest {m} mean / p95 (mm)" for m in MODES) + " | twist "
              + " / ".join(MODES) + " (°) | seed set-up twist (°) | time / target (s) |",
-             "|---|---|---|---|---|" + "---|" * len(MODES) + "---|---|---|"]
+             "|---|---|---|---|---|---|" + "---|" * len(MODES) + "---|---|---|"]
     for kind in KINDS:
         for mp in maps:
             rs = [r for r in results if r["kind"] == kind and r["map"] == mp]
@@ -149,6 +152,7 @@ def table(results, maps) -> str:
                 return float(np.mean([f(r["res"]) for r in rs]))
 
             cells = [f"{kind} ({len(rs)})", mp,
+                     f"{m(lambda x: x['auto']['mean']):.1f} / {m(lambda x: x['auto']['max']):.1f}",
                      f"{m(lambda x: x['functional']['mean']):.1f} / {m(lambda x: x['functional']['max']):.1f}",
                      f"{m(lambda x: x['p2p']['mean']):.1f} / {m(lambda x: x['p2p']['max']):.1f}"]
             if all("registration" in r["res"] for r in rs):
@@ -187,19 +191,22 @@ def overall(results, mp) -> str:
     rs = [r["res"] for r in results if r["map"] == mp]
     if not rs:
         return ""
-    jm = np.mean([r["functional"]["mean"] for r in rs])
-    jx = np.max([r["functional"]["max"] for r in rs])
-    jxm = np.mean([r["functional"]["max"] for r in rs])
+    jm = np.mean([r["auto"]["mean"] for r in rs])
+    jx = np.max([r["auto"]["max"] for r in rs])
+    jxm = np.mean([r["auto"]["max"] for r in rs])
+    fm = np.mean([r["functional"]["mean"] for r in rs])
+    fxm = np.mean([r["functional"]["max"] for r in rs])
     s = [r["modes"]["schedule"] for r in rs]
     least = sum(1 for r in rs if r["modes"]["schedule"]["twist"] <= min(r["modes"][m]["twist"] for m in MODES))
-    return (f"{mp} map, all {len(rs)} targets: functional joints mean {jm:.1f} mm, max {jxm:.1f} mm (mean of the "
-            f"per-target maxima; worst target {jx:.1f} mm); schedule rest points mean {np.mean([x['mean'] for x in s]):.1f}"
+    return (f"{mp} map, all {len(rs)} targets: rig()'s joints (skeleton_method='auto') mean {jm:.1f} mm, max "
+            f"{jxm:.1f} mm (mean of the per-target maxima; worst target {jx:.1f} mm); functional joints mean {fm:.1f}"
+            f" mm, max {fxm:.1f} mm; schedule rest points mean {np.mean([x['mean'] for x in s]):.1f}"
             f" mm, 95th pct {np.mean([x['p95'] for x in s]):.1f} mm; schedule has the least twist on {least}/{len(rs)}"
             f" targets; median time {np.median([r['time'] for r in rs]):.2f} s"
             + (f"; registration joints mean {np.mean([r['registration']['mean'] for r in rs]):.1f} mm,"
                f" max {np.mean([r['registration']['max'] for r in rs]):.1f} mm (mean of the per-target maxima)"
                if all("registration" in r for r in rs) else "")
-            + f"; rig()'s rest pose (no markers, started from the map's pose) mean "
+            + f"; rig()'s rest pose (surface markers, started from the map's pose) mean "
               f"{np.mean([r['rig']['mean'] for r in rs]):.1f} mm, 95th pct {np.mean([r['rig']['p95'] for r in rs]):.1f} mm")
 
 
@@ -289,7 +296,7 @@ def rig_60k(template, seed: int, n: int = 6) -> str:
 
     gen = Generator(seed + 7)
     styles = ("apose", "relaxed", "raised", "action", "contact", "walk")
-    rig(clean(as_shape(template.vertices, template.faces)), template)  # warm the template caches
+    rig(clean(as_shape(template.vertices, template.faces)), template, shared_topology=False)  # warm the caches
     t_api, t_cli = [], []
     with tempfile.TemporaryDirectory() as d:
         for i in range(n):
@@ -403,11 +410,13 @@ generator's true correspondence (this step's own error), "auto" = `o3dskin.corre
 
 * Joint error: distance of each transferred joint head to the true posed joint, over the 52 skinned bones (the
   weightless floor handle `Root` is a placement convention, not a joint of the body), mean and max per target,
-  averaged over the targets. `functional` = the default transfer (regressor through the functional map, in the
-  template's eigen + skinning function space, coverage-weighted); `p2p` = the regressor through the inverted
-  point map (baseline).
-* Rest-pose points: the benchmark's pipeline (functional joints, surface markers, `init="aim"`) per mode, and
-  (summary lines) `rig()`'s own (functional joints, no markers, started from the correspondence's pose); error of
+  averaged over the targets. `rig default (auto)` = `rig()`'s joints (`o3dskin.rig.skeleton_joints`:
+  `functional` where the map is known vertex for vertex or is the GT map, the registration's joints otherwise);
+  `functional` = the seed's regressor through the functional map (in the template's eigen + skinning function
+  space, coverage-weighted); `p2p` = the regressor through the inverted point map (baseline); `registration` =
+  the registered, body-adapted template's own joints.
+* Rest-pose points: the benchmark's pipeline (rig()'s default joints, surface markers, `init="aim"`) per mode,
+  and (summary lines) `rig()`'s own (the same joints and markers, started from the correspondence's pose); error of
   each point against the true rest pose expressed in the template's rest directions (see
   `benchmarks/bench_rig.py`), both sides centred; mean and 95th percentile per target, averaged over targets.
   Un-posing uses the true weights with the GT map and `weights.transfer_weights(..., "refined")` with the auto

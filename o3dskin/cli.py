@@ -344,9 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--landmarks", default=None, metavar="FILE", help="optional landmark correspondences")
     r.add_argument("--method", default="refined", choices=("p2p", "functional", "coordinate", "refined"),
                    help="weight-transfer method (default refined)")
-    r.add_argument("--skeleton", default="functional", choices=("functional", "p2p", "registration"),
-                   help="skeleton-transfer method (default functional: the ring regressor through the functional "
-                        "map; registration: the registered template's joints, ~0.4 s faster)")
+    r.add_argument("--skeleton", default="auto", choices=("auto", "functional", "p2p", "registration"),
+                   help="skeleton-transfer method (default auto: the ring regressor through the map where the map "
+                        "is known vertex for vertex, else the registered template's joints; functional: the ring "
+                        "regressor through the functional map)")
     r.add_argument("--ignore-topology", action="store_true",
                    help="map a target with the template's own vertices and triangles automatically too (it is "
                         "otherwise mapped vertex for vertex)")

@@ -164,7 +164,7 @@ def _scatter(shape, values: np.ndarray) -> np.ndarray:
     return values[inv]
 
 
-SKELETON_METHODS = ("registration", "functional", "p2p")
+SKELETON_METHODS = ("auto", "registration", "functional", "p2p")
 
 
 def registered_joints(template, corr) -> np.ndarray:
@@ -180,16 +180,41 @@ def registered_joints(template, corr) -> np.ndarray:
     return float(getattr(corr, "scale", 1.0)) * G[:, :3, 3]
 
 
+def skeleton_joints(template, shape, corr, method: str = "auto") -> np.ndarray:
+    """The target's joints (B, 3) by ``method`` (:data:`SKELETON_METHODS`). ``auto`` (rig()'s default): the ring
+    regressor carried through the map (``functional``) where the map is known vertex for vertex (a target with the
+    template's triangulation: exact for any pose of the template's body), else the registered, body-adapted
+    template's own joints (``registration``), where a registration is at hand (else ``functional``).
+
+    Why: through an estimated map, the ring regressor amplifies the map's and the sampling's small errors — a knee
+    is an affine combination of its ring with coefficients up to +-38 (exact for the template's body shapes), a
+    regressor without that exactness puts knees 45 mm off — while the registration places the body's joints
+    with its pose and shape model: on the benchmark's 23 remeshed and cloud targets mapped well, 10.9 mm mean /
+    42.3 mm max against 11.6 / 51.9 (knees 8-10 against 23 mm; the fingers 0-6 mm worse)."""
+    from .skeleton_transfer import transfer_skeleton
+
+    if method not in SKELETON_METHODS:
+        raise ValueError(f"unknown skeleton method {method!r}; choose one of {', '.join(SKELETON_METHODS)}")
+    if method == "auto":
+        exact = str(getattr(corr, "info", {}).get("shared_triangulation", "")).startswith("used")
+        has_reg = getattr(corr, "registered_joints", None) is not None or \
+            getattr(corr, "adapted_vertices", None) is not None
+        method = "registration" if has_reg and not exact else "functional"
+    if method == "registration":
+        return registered_joints(template, corr)
+    return transfer_skeleton(template, shape, corr, method=method)
+
+
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,
-        rest_mode: str = "schedule", skeleton_method: str = "functional", shared_topology: bool = True) -> RiggedTarget:
+        rest_mode: str = "schedule", skeleton_method: str = "auto", shared_topology: bool = True) -> RiggedTarget:
     """Rig ``target`` (a path, an Open3D mesh / point cloud, an (n, 3) array, (points, faces), a Shape) with
     ``template`` (default: the embedded MakeHuman body with the game_engine rig).
 
     Stages: clean -> correspondence -> weights (``method``) -> skeleton -> rest pose.
-    ``skeleton_method``: ``functional`` (default: the seed's ring regressor carried through the functional map;
-    the lowest joint errors of the three in docs/benchmarks_rig.md, ~0.5 s on a 60k-point cloud), ``p2p`` (the
-    regressor through the point-to-point map) or ``registration`` (the registered, body-adapted template's own
-    joints: free, but they follow the template's smooth shape rather than the target's surface).
+    ``skeleton_method``: ``auto`` (default, :func:`skeleton_joints`: ``functional`` for a map known vertex for
+    vertex, else ``registration``), ``functional`` (the seed's ring regressor carried through the functional map,
+    ~0.5 s on a 60k-point cloud), ``p2p`` (the regressor through the point-to-point map) or ``registration``
+    (the registered, body-adapted template's own joints, free); errors of each in docs/benchmarks_rig.md.
     ``shared_topology``: a mesh with the template's own vertices and triangles is mapped vertex for vertex
     (:func:`o3dskin.correspondence.correspond`); ``False``: the automatic map for it too.
     ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
@@ -200,7 +225,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     from .correspondence import DOUBTFUL_PART_CONFIDENCE, RELIABLE_CONFIDENCE, correspond
     from .geometry import as_shape, clean, load_geometry
     from .restpose import recover_rest_pose, scaled_rest_joints, unpose
-    from .skeleton_transfer import surface_markers, transfer_skeleton
+    from .skeleton_transfer import surface_markers
     from .template import Template, load_template
     from .weights import METHODS, transfer_weights
 
@@ -236,10 +261,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     step(2)
     W = transfer_weights(tpl, shape, corr, method=method)
     step(3)
-    if skeleton_method == "registration":
-        joints = registered_joints(tpl, corr)
-    else:
-        joints = transfer_skeleton(tpl, shape, corr, method=skeleton_method)
+    joints = skeleton_joints(tpl, shape, corr, skeleton_method)
     step(4)
     # start from the registration's pose; its translation is re-expressed for the fit's bone-length-scaled
     # skeleton (the registration's own is in the frame of its global scale)

@@ -50,7 +50,7 @@ def fake_rig(monkeypatch, case_rig):
     calls = []
 
     def fake(target, template=None, *, method="refined", landmarks=None, seed=0, progress=None,
-             skeleton_method="functional", shared_topology=True):
+             skeleton_method="auto", shared_topology=True):
         calls.append(dict(n=target.n_points, template=template.name, method=method, landmarks=landmarks, seed=seed,
                           skeleton=skeleton_method, shared_topology=shared_topology))
         if progress is not None:
@@ -91,7 +91,7 @@ def test_rig_to_npz_and_glb(capsys, files, tmp_path, fake_rig):
                          "--seed", "3")
     assert code == 0, err
     assert fake_rig[-1] == dict(n=2500, template="makehuman/game_engine", method="p2p", landmarks=None, seed=3,
-                                skeleton="functional", shared_topology=True)
+                                skeleton="auto", shared_topology=True)
     assert "r.npz" in out and "2500 points" in out
     from o3dskin.animate import load_rig
 

@@ -158,3 +158,22 @@ def test_bad_inputs(tpl, gen):
     assert info["max_mm"] < 1e-3
     rest, _ = unpose(tpl.vertices, tpl.weights, tpl, pose, trans, joints=info["joints"])
     assert np.abs(rest - tpl.vertices).max() < 1e-6
+
+
+def test_rig_default_joints(tpl, gen):
+    """rig()'s default skeleton ('auto'): the ring regressor through a map known vertex for vertex, the
+    registration's joints through an estimated one; an unknown method is named."""
+    import dataclasses
+
+    from o3dskin.correspondence import correspond
+    from o3dskin.geometry import as_shape, clean
+    from o3dskin.rig import skeleton_joints
+
+    c = gen.case(3, kind="same")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh)
+    assert np.allclose(skeleton_joints(tpl, sh, cor), transfer_skeleton(tpl, sh, cor, method="functional"))
+    estimated = dataclasses.replace(cor, info={})  # the same map as if estimated
+    assert np.allclose(skeleton_joints(tpl, sh, estimated), cor.registered_joints)
+    with pytest.raises(ValueError, match="unknown skeleton method 'ring'"):
+        skeleton_joints(tpl, sh, cor, "ring")
