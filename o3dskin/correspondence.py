@@ -44,8 +44,8 @@ TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
 # 8+ cm maps scored 0.07-0.54
 RELIABLE_CONFIDENCE = 0.6
 # mean confidence of a limb (head, an arm, a leg) below which it is reported doubtful: on the benchmark's 72
-# cases 2 limbs score below it, both more than 5 cm off (11 limbs are; at 0.5: 4 below, all of them off, and a
-# right one at 0.50); the reliable real characters' heads score 0.48-0.49 (stylised hair: mapped right). Hands
+# cases 2 limbs scored below it, both more than 5 cm off (11 limbs were; at 0.5: 4 below, all of them off, and a
+# right one at 0.50; the second look at each dropped hand has since fixed one of the two); the reliable real characters' heads score 0.48-0.49 (stylised hair: mapped right). Hands
 # are not judged: fingers explain less even where they are mapped right
 DOUBTFUL_PART_CONFIDENCE = 0.45
 JUDGED_PARTS = ("head", "arm_l", "arm_r", "leg_l", "leg_r")
@@ -1010,7 +1010,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # limb mask it spoils) and fit again; the surface registration places it. The head only first and while
         # three limbs keep their rings (after a foot was dropped, a stylised character's big head was dropped
         # instead of its other, unfit foot)
-        kept = None
+        kept = []
         for _ in range(0 if core else 2):
             med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
             present = [q for q in range(1, 5) if np.any(roles == q)]
@@ -1020,11 +1020,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
                 break
             keep = (roles != worst) & (roles != 5)
-            if kept is None and TIP_ROLES[worst].startswith("hand"):
-                # the labelling with this hand's rings kept, for a second look (a raised or bent arm whose hand
-                # merely fits worse than the rest)
-                kept = dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_limbs_down(skel, Rw, dropped), trans=trans,
-                            scale=scale, hand_kept=TIP_ROLES[worst])
+            if TIP_ROLES[worst].startswith("hand"):
+                # the labelling with this hand's rings kept (and the limbs dropped so far dropped), for a second
+                # look: a raised or bent arm whose hand merely fits worse than the rest. Each dropped hand gets
+                # its own: a crouched body whose left hand rests on it and whose right arm is raised drops the
+                # left hand first, and keeping it also keeps the wrong tip
+                kept.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_limbs_down(skel, Rw, dropped), trans=trans,
+                                 scale=scale, hand_kept=TIP_ROLES[worst]))
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             Rw, trans, scale, dist = fit(r, ids, tgt)
             dropped.append(TIP_ROLES[worst])
@@ -1182,8 +1184,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
     looks = []
     for x in [c] + list(rel):
-        if x.get("kept") is not None and all(x["kept"] is not y for y in looks):
-            looks.append(x["kept"])
+        looks += [k for k in x.get("kept") or () if all(k is not y for y in looks)]
     looks = looks[:_HAND_LOOKS]
 
     def look(x):

@@ -291,16 +291,19 @@ def test_reliability_flag_and_rig_warning(tpl, monkeypatch):
     assert r.n_points == sh.n_points
 
 
-def test_doubtful_limb_named(tpl):
-    """A reliable map (mean confidence 0.83) with one arm wrong (a crouched action pose scanned: the right arm
-    14 cm off): its part confidence names it, and rig() warns of that arm; a good map names nothing."""
+def test_doubtful_limb_named(tpl, monkeypatch):
+    """A reliable map with one arm wrong: its part confidence names it, and rig() warns of that arm; a good map names
+    nothing. The wrong arm: a crouched action pose scanned, whose second look at the arms is switched off (with it,
+    the raised right arm is found: test_second_look_at_each_dropped_hand)."""
     import warnings
 
+    import o3dskin.correspondence as corr_mod
     from o3dskin.rig import UnreliableCorrespondenceWarning, rig
 
     good = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)
     assert good.doubtful_parts == [] and good.describe_doubts() == ""
     assert min(good.part_confidence[p] for p in ("head", "arm_l", "arm_r", "leg_l", "leg_r")) > 0.8
+    monkeypatch.setattr(corr_mod, "_HAND_LOOKS", 0)
     c = Generator(0).case(9, kind="cloud", style="action")
     sh = clean(as_shape(c.points))
     cor = correspond(tpl, sh, seed=9)
@@ -311,6 +314,21 @@ def test_doubtful_limb_named(tpl):
         rig(as_shape(c.points), tpl, seed=9)
     msgs = [str(w.message) for w in caught if issubclass(w.category, UnreliableCorrespondenceWarning)]
     assert len(msgs) == 1 and "the right arm (0." in msgs[0], msgs
+
+
+def test_second_look_at_each_dropped_hand(tpl):
+    """A crouched action pose scanned, both hands dropped from every labelling (the left rests on the body, the
+    right arm is raised): the left is dropped first, and keeping it would also keep its wrong tip; the second look
+    with the right hand kept (the left still dropped) finds the raised arm (3.4 cm mean, the arm 14+ cm off, with
+    only the first)."""
+    c = Generator(0).case(9, kind="cloud", style="action")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=9)
+    assert cor.info.get("hand_kept") == "hand_r"
+    gt = c.template_points[sh.index_map]
+    assert _region_err(tpl, cor, gt, ["upperarm_r", "lowerarm_r"]) < 0.03
+    assert _err(cor, gt).mean() < 0.02
+    assert cor.doubtful_parts == []
 
 
 def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
