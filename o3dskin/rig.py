@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -222,6 +223,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     or one whose head, arm or leg it explains poorly (``doubtful_parts``), raises an
     :class:`UnreliableCorrespondenceWarning` naming the doubtful limbs; the rig is returned all the same.
     """
+    from .basis import _blas_single_thread
     from .correspondence import DOUBTFUL_PART_CONFIDENCE, RELIABLE_CONFIDENCE, correspond
     from .geometry import as_shape, clean, load_geometry
     from .restpose import recover_rest_pose, scaled_rest_joints, unpose
@@ -259,16 +261,22 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
             f"part of the automatic correspondence looks unreliable: {doubts} (confidence < "
             f"{DOUBTFUL_PART_CONFIDENCE}) may be labelled or placed wrong; {advice}"), stacklevel=2)
     step(2)
-    W = transfer_weights(tpl, shape, corr, method=method)
+    # the weights are needed only to un-pose: they are transferred on a second thread while the skeleton and
+    # rest pose are solved (numpy, SciPy and the KD-trees release the GIL; BLAS kept to one thread each)
+    with _blas_single_thread(), ThreadPoolExecutor(max_workers=1) as pool:
+        weights = pool.submit(transfer_weights, tpl, shape, corr, method=method)
+        joints = skeleton_joints(tpl, shape, corr, skeleton_method)
+        # start from the registration's pose; its translation is re-expressed for the fit's bone-length-scaled
+        # skeleton (the registration's own is in the frame of its global scale)
+        trans0 = joints[0] - scaled_rest_joints(tpl.skeleton, joints)[0]
+        # surface markers (the target grouped by the template region it maps to) pin the twists the joints
+        # leave free
+        markers = surface_markers(tpl, shape.points, corr)
+        pose, trans, info = recover_rest_pose(tpl, joints, mode=rest_mode, init=(corr.pose, trans0),
+                                              markers=markers)
+        W = weights.result()
     step(3)
-    joints = skeleton_joints(tpl, shape, corr, skeleton_method)
     step(4)
-    # start from the registration's pose; its translation is re-expressed for the fit's bone-length-scaled
-    # skeleton (the registration's own is in the frame of its global scale)
-    trans0 = joints[0] - scaled_rest_joints(tpl.skeleton, joints)[0]
-    # surface markers (the target grouped by the template region it maps to) pin the twists the joints leave free
-    markers = surface_markers(tpl, shape.points, corr)
-    pose, trans, info = recover_rest_pose(tpl, joints, mode=rest_mode, init=(corr.pose, trans0), markers=markers)
     # the fitted joints: the weightless placement handle (game_engine's floor "Root") then agrees with the pose
     joints = np.asarray(info.get("joints", joints))
     rest_points, rest_joints = unpose(shape.points, W, tpl.skeleton, pose, trans, joints=joints)
