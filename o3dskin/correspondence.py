@@ -5,7 +5,7 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
 1. geodesic extremities of the target (heat method, potpourri3d, on meshes; on point clouds shortest paths in
    a neighbourhood graph cut between touching sheets) labelled head / hands / feet by their geodesic distance
    matrix and area profiles, as several hypotheses (left/right mirrors, feet sided independently, one tip
-   allowed to be wrong, head and feet only);
+   allowed to be wrong, head and feet only, head and hands only);
 2. for each hypothesis, geodesic *rings* around the tips (level sets of the distance, measured in each limb's
    own length) paired with the template's: their centroids lie on the limb axes, so an LBS pose + scale fit to
    them places every limb without front/back ambiguity;
@@ -18,7 +18,7 @@ No user input needed (optional landmark pairs). In order (details in :func:`corr
    template (triangle + barycentric), with a confidence; the functional map ``C`` is that point map's,
    ``Phi_S^T M_S Phi_T[p2p]``, in the bases computed on first access;
 5. second looks: labellings that dropped a hand (started hanging down) registered again with it kept; a
-   doubtfully explained map's runner-ups; for a map that explains hardly anything, a labelling read off a
+   doubtfully explained map's three runner-ups; for a map that explains hardly anything, a labelling read off a
    registration started from the principal axes alone. The best explained target (mean confidence) wins;
 6. the winner's registration gets a few last steps pairing target points with the template only (no template
    vertex pulled into a hole of the scan), and the target is embedded again.
@@ -256,6 +256,22 @@ def core_labellings(DT, DS, rootT: float, rootS: float, aT, aS) -> list[np.ndarr
     return [np.array([h, -1, -1, f1, f2]), np.array([h, -1, -1, f2, f1])]
 
 
+def upper_labellings(DT, DS, rootT: float, rootS: float, aT, aS) -> list[np.ndarray]:
+    """Head and hands only, for bodies whose feet are no two extremities (standing feet together, a walk frame
+    with the feet passing each other: one tip for both): the (head, hand, hand) triple of candidates that best
+    matches the template's, as :func:`core_labellings` does for head and feet, and the same with the hands
+    swapped. Feet are -1: the legs start straight and the surface registration places them."""
+    m = len(DS)
+    roles = [0, 1, 2]
+    trip = np.array(list(itertools.permutations(range(m), 3)))
+    ref = np.log(np.array([DT[0, 1], DT[0, 2], DT[1, 2]]) / rootT)
+    x = np.log(np.maximum(np.stack([DS[trip[:, 0], trip[:, 1]], DS[trip[:, 0], trip[:, 2]],
+                                    DS[trip[:, 1], trip[:, 2]]], 1), 1e-9) / rootS) - ref
+    cost = np.where(x > 0, x, -_LAB_NEG * x).sum(1) + _LAB_BLOB * _profile_cost(aS[trip], aT[roles]).sum(1)
+    h, h1, h2 = trip[int(np.argmin(cost))]
+    return [np.array([h, h1, h2, -1, -1]), np.array([h, h2, h1, -1, -1])]
+
+
 def orientation_score(P: np.ndarray, N: np.ndarray, p2p: np.ndarray, V: np.ndarray, NV: np.ndarray,
                       n_samples: int = 4000, k: int | None = None, seed: int = 0) -> float:
     """Does the point map keep the surface's orientation? Mean over random local triangles (i, j1, j2) of the
@@ -491,7 +507,7 @@ _FACING_MARGIN = 0.05
 # a few others (the runner-up, the facing test's relatives): the best explained target wins
 _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
 _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
-_SECOND_OPINIONS = 2
+_SECOND_OPINIONS = 3
 _RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
@@ -961,11 +977,14 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     hyps = label_hypotheses(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["areas"], aS, n_keep=n_hypotheses,
                             sides=True)
     hyps += core_labellings(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["rootA"], rootAS, td["areas"], aS)
+    hyps += upper_labellings(td["fields"][:, td["tips"]], fieldsS[:, tipS], td["rootA"], rootAS, td["areas"], aS)
     # each labelling's head settles on the top of the head (away from its feet); new points join the tips
     heads: dict = {}
     extent = _tip_extent(fieldsS[:, tipS])
     tipS, fieldsS = list(tipS), list(fieldsS)
     for perm in hyps:
+        if perm[3] < 0:  # no feet to settle it against
+            continue
         key = (int(perm[0]), int(perm[3]), int(perm[4]))
         if key not in heads:
             top = settled_head(fieldsS[key[0]], np.array([fieldsS[key[1]], fieldsS[key[2]]]), extent)
@@ -986,6 +1005,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         h, perm = item
         r = reg.copy()
         core = perm[1] < 0  # head and feet only: both arms start hanging down
+        upper = perm[3] < 0  # head and hands only: both legs start straight
         perm = np.where(perm < 0, perm[0], perm)
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
                                     ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]))
@@ -1004,6 +1024,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             keep = ~np.isin(roles, (1, 2, 5))
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             dropped = ["hand_l", "hand_r"]
+        if upper:
+            keep = ~np.isin(roles, (3, 4, 5))
+            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
+            dropped = ["foot_l", "foot_r"]
         Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under, a head
         # fused with the hands raised onto it): its rings cannot fit; drop that limb (and the torso rings, whose
@@ -1011,7 +1035,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # three limbs keep their rings (after a foot was dropped, a stylised character's big head was dropped
         # instead of its other, unfit foot)
         kept = []
-        for _ in range(0 if core else 2):
+        for _ in range(0 if core or upper else 2):
             med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
             present = [q for q in range(1, 5) if np.any(roles == q)]
             worst = max(present + ([0] if np.any(roles == 0) and len(present) >= 3 and not dropped else []),

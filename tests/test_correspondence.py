@@ -357,17 +357,30 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     assert _err(quick, tpl.vertices[sh.index_map]).mean() < 0.02
 
 
-def test_doubtful_map_not_left_facing_backwards(tpl):
-    """A remeshed walk frame with the feet together (both feet dropped, no facing relative): its first choice faces
-    backwards (36 cm off, mean confidence 0.69); the doubtful map's second opinion turns it round."""
+def test_feet_together_mapped_from_head_and_hands(tpl):
+    """A remeshed walk frame with the feet together: one extremity for both feet, so every labelling of five tips
+    takes some other point for a foot (it came out facing backwards, 36 cm off, before the second opinion turned
+    it round). The labelling of head and hands alone, legs started straight, maps it."""
     c = Generator(7).case(5, kind="remeshed", style="walk")
     sh = clean(as_shape(c.points, c.faces))
     cor = correspond(tpl, sh, seed=5)
-    gt = c.template_points[sh.index_map]
-    e = _err(cor, gt)
-    flipped = np.mean(np.linalg.norm(cor.template_points - gt * np.array([-1.0, 1.0, 1.0]), axis=1) < e)
-    assert "second_opinion" in cor.info
-    assert flipped < 0.3 and e.mean() < 0.12, f"mean {e.mean() * 100:.1f} cm, {flipped:.0%} flipped"
+    e = _err(cor, c.template_points[sh.index_map])
+    assert cor.info[f"hypothesis_{cor.info['hypothesis']}_dropped"] == "foot_l,foot_r"
+    assert e.mean() < 0.015, f"mean {e.mean() * 100:.1f} cm"
+
+
+def test_doubtful_map_gets_second_opinions(tpl):
+    """A cloud walk frame with the feet together whose best two registered labellings each took a wrong point for
+    a foot (8.9 cm off, mean confidence 0.73): the doubtful map's third second opinion, head and hands alone,
+    explains the target best."""
+    c = Generator(7).case(11, kind="cloud", style="walk")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=11)
+    e = _err(cor, c.template_points[sh.index_map])
+    flipped = np.mean(np.linalg.norm(cor.template_points - c.template_points[sh.index_map]
+                                     * np.array([-1.0, 1.0, 1.0]), axis=1) < e)
+    assert len(cor.info["second_opinion"]) >= 2 * 3 + 1  # scores of the choice and 3 alternatives, their ids
+    assert flipped < 0.05 and e.mean() < 0.015, f"mean {e.mean() * 100:.1f} cm, {flipped:.0%} flipped"
 
 
 def test_dropped_hand_looked_at_again(tpl):
