@@ -517,11 +517,34 @@ def point_cloud_components(points: np.ndarray, k: int = 10, radius_factor: float
     return c, labels, radius
 
 
+def _coherent_order(points: np.ndarray, cells: int = 200) -> np.ndarray:
+    """A permutation that visits ``points`` voxel by voxel (row-major over a grid of ~``cells`` voxels along the
+    diagonal): neighbouring queries then walk the same branches of a KD-tree."""
+    lo = points.min(0)
+    h = max(float(np.linalg.norm(points.max(0) - lo)) / cells, 1e-12)
+    q = np.floor((points - lo) / h).astype(np.int64)
+    dims = q.max(0) + 1
+    return np.argsort((q[:, 1] * dims[0] + q[:, 0]) * dims[2] + q[:, 2], kind="stable")
+
+
+def query_coherent(tree: cKDTree, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``tree.query(queries, k, workers=-1)``, the same distances and indices, faster for many queries: they
+    are answered in a spatially coherent order (a 1M-point cloud's 17 nearest neighbours: 7.6 -> 3.3 s on
+    2 cores; a random order makes every query miss the cache)."""
+    if len(queries) < 50_000:
+        return tree.query(queries, k=k, workers=-1)
+    o = _coherent_order(queries)
+    d, i = tree.query(queries[o], k=k, workers=-1)
+    dd, ii = np.empty_like(d), np.empty_like(i)
+    dd[o], ii[o] = d, i
+    return dd, ii
+
+
 def _knn(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(distances, indices) (n, k) of the k nearest *other* points."""
     k = min(k, len(points) - 1)
     tree = tree if tree is not None else cKDTree(points)
-    d, i = tree.query(points, k=k + 1, workers=-1)
+    d, i = query_coherent(tree, points, k + 1)
     return d[:, 1:], i[:, 1:]
 
 
@@ -676,11 +699,18 @@ def _check_spread(points: np.ndarray, name: str) -> None:
         raise GeometryError(f"{name}: all {len(points)} points are collinear (no surface)")
 
 
-def _merge_duplicates(points: np.ndarray, tol: float) -> np.ndarray:
-    """Representative labels: rep[i] = smallest index of the duplicate cluster of point i."""
+def _merge_duplicates(points: np.ndarray, tol: float, knn: tuple | None = None) -> np.ndarray:
+    """Representative labels: rep[i] = smallest index of the duplicate cluster of point i. ``knn``: the
+    points' (distances, indices) of their k nearest, themselves included; enough unless some point has all k
+    within ``tol``."""
     n = len(points)
     if tol > 0:
-        pairs = cKDTree(points).query_pairs(tol, output_type="ndarray")
+        if knn is not None and not np.any(knn[0][:, -1] <= tol):
+            close = knn[0] <= tol
+            pairs = np.stack([np.repeat(np.arange(n), close.sum(1)), knn[1][close]], 1)
+            pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+        else:
+            pairs = cKDTree(points).query_pairs(tol, output_type="ndarray")
     else:
         _, inv = np.unique(points, axis=0, return_inverse=True)
         inv = inv.ravel()
@@ -788,7 +818,8 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
 
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
-                         report: dict, neighbours: np.ndarray, orient_max: int = 12_000) -> np.ndarray:
+                         report: dict, neighbours: np.ndarray, orient_max: int = 12_000,
+                         dense_max: int = 120_000) -> np.ndarray:
     import open3d as o3d
     n = len(points)
     use_given = False
@@ -801,6 +832,15 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
     else:
         if estimate is False:
             raise GeometryError("normals missing or invalid and estimate_normals=False")
+        if n > dense_max:
+            # a dense cloud's nearest points span a few millimetres, where the scanner's noise decides the
+            # tangent plane: the normals are estimated on a voxel sample of about dense_max / 2 points (the
+            # spacing of a 60k-point body) and every point takes its nearest sample point's
+            R = points[_voxel_representatives(points, dense_max // 2)]
+            nr = _point_cloud_normals(R, None, True, report, _knn(R, neighbours.shape[1])[1], orient_max, dense_max)
+            report["normals"] = (f"estimated on a voxel sample of {len(R)} points (PCA of {neighbours.shape[1] + 1} "
+                                 f"nearest), each point its nearest sample point's")
+            return nr[query_coherent(cKDTree(R), points, 1)[1]]
         normals = estimate_point_normals(points, neighbours)
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
         # consistent orientation (Hoppe's MST, Open3D), on a voxel-grid subsample for large clouds
@@ -816,7 +856,7 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
             # avoids copying the orientation from the opposite side of thin parts
             Q = points[sub]
-            _, nb = cKDTree(Q).query(points, k=4, workers=-1)
+            _, nb = query_coherent(cKDTree(Q), points, 4)
             off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], sn[nb]))
             best = nb[np.arange(n), np.argmin(off, axis=1)]
             sg = np.sign(np.einsum("ij,ij->i", normals, sn[best]))
@@ -922,7 +962,10 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
     rel = 1e-6 if merge_tol is None else float(merge_tol)
     if rel < 0:
         raise ValueError(f"clean: merge_tol must be >= 0, got {merge_tol}")
-    rep = _merge_duplicates(P, rel * diag)
+    # a point cloud's neighbours (itself and 16 more) serve the merge and, when nothing merges, the components
+    # and the tangent planes
+    knn_all = query_coherent(cKDTree(P), P, 17) if not was_mesh and len(P) > 17 else None
+    rep = _merge_duplicates(P, rel * diag, knn_all)
     # `pos` maps every current point to its slot in the working arrays
     uniq = np.flatnonzero(rep == np.arange(len(P)))
     slot = np.full(len(P), -1, np.int64)
@@ -969,7 +1012,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         size[np.bincount(lab[used], minlength=ncomp) == 0] = 0.0  # unreferenced singletons
         unit = "area"
     else:
-        knn = _knn(W, 16)  # 10 for the components, 16 for the tangent planes
+        # 10 for the components, 16 for the tangent planes
+        knn = (knn_all[0][:, 1:], knn_all[1][:, 1:]) if knn_all is not None and len(W) == len(P) else _knn(W, 16)
         ncomp, lab, radius = point_cloud_components(W, knn=knn)
         report["component_radius"] = radius
         size = np.bincount(lab, minlength=ncomp).astype(np.float64)
