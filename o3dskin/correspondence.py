@@ -511,6 +511,7 @@ _SECOND_OPINIONS = 3
 _RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
+_PROBE_POINTS = 200_000  # targets with more points: the candidates' confidences on this many, the choice's on all
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -1182,9 +1183,14 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
         return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm[idx], 1), 0.0, 1.0), tri, bary
 
+    # a large target's candidates are compared on a random sample of its points (their mean confidences over
+    # _PROBE_POINTS differ from the full ones by ~0.1%); only the chosen one embeds every point
+    probe = slice(None) if n <= _PROBE_POINTS else \
+        np.sort(np.random.default_rng(seed + 6).choice(n, _PROBE_POINTS, replace=False))
+
     def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True):
-        """---- 4. refinement (on a denser sample, unless ``resample`` is off) and embedding of the target on the
-        template's surface."""
+        """---- 4. refinement (on a denser sample, unless ``resample`` is off) and embedding of the target (its
+        ``probe`` points) on the template's surface."""
         dense = resample and refine and _REFINE_POINTS != _REG_POINTS
         r = r0.resampled(_REFINE_POINTS, seed + 3) if dense else r0.copy()
         r.c[:] = shape_c
@@ -1197,14 +1203,16 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                         morph_prior=_MORPH_PRIOR, both_ways=both_ways)
         posed_all, _, G = r.posed(Rw, trans)
         posed = posed_all[:nv]
-        conf, tri, bary = explained(posed, slice(None))
+        conf, tri, bary = explained(posed, probe)
         return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
                     conf=conf, rest=r.rest_vertices().copy(), scale=r.scale, reg=r)
 
     # ---- 5. a second look at the arms: the chosen labelling and its facing relatives each with the hand they
     # dropped kept (a raised or bent arm, not a hand at the thigh); each look gets the full registration while the
     # choice is refined, and the one whose registered template explains the target best wins
-    sub = np.random.default_rng(seed + 5).choice(n, min(n, _LOOK_POINTS), replace=False)
+    n_probe = n if n <= _PROBE_POINTS else _PROBE_POINTS
+    sub = np.random.default_rng(seed + 5).choice(n_probe, min(n_probe, _LOOK_POINTS), replace=False)  # in probe
+    look_idx = sub if n <= _PROBE_POINTS else probe[sub]  # ... in the target
 
     looks = []
     for x in [c] + list(rel):
@@ -1215,7 +1223,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         """Labelling ``x`` registered in full on a copy of ``reg``, with how well it explains the ``sub`` sample."""
         r2 = reg.copy()
         R2, t2 = full_fit(x, r2)
-        return r2, R2, t2, float(explained(r2.posed(R2, t2)[0][:nv], sub)[0].mean())
+        return r2, R2, t2, float(explained(r2.posed(R2, t2)[0][:nv], look_idx)[0].mean())
 
     def refined(x):
         """Labelling ``x`` registered in full and refined (:func:`finish`)."""
@@ -1244,7 +1252,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r1 = reg.copy()
         r1.c[:] = shape_c
         r1.scale = scale
-        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], sub)[0].mean())
+        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     else:
         fin = finish(reg, Rw, trans, shape_c, scale)
@@ -1308,6 +1316,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         chosen = fin["reg"]
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False)
+    if n > _PROBE_POINTS:  # the choice's embedding of every target point
+        fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]
     info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())

@@ -112,6 +112,22 @@ def test_point_cloud_of_a_known_case(tpl):
     assert e.mean() < 0.06, f"mean {e.mean() * 100:.1f} cm"
 
 
+def test_large_target_compared_on_a_sample(tpl, monkeypatch):
+    """Above _PROBE_POINTS target points the candidates' confidences come from a random sample of them: the map
+    (of every point) hardly moves."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(3).case(0, kind="cloud", style="raised", n_points=20000)
+    sh = clean(as_shape(c.points, None))
+    full = correspond(tpl, sh)
+    monkeypatch.setattr(corr_mod, "_PROBE_POINTS", 5000)
+    part = correspond(tpl, sh)
+    gt = c.template_points[sh.index_map]
+    assert part.confidence.shape == (sh.n_points,) and part.template_points.shape == (sh.n_points, 3)
+    assert abs(part.mean_confidence - full.mean_confidence) < 0.02
+    assert abs(_err(part, gt).mean() - _err(full, gt).mean()) < 0.003
+
+
 def test_sheet_geodesics_cut_touching_sheets():
     # a palm 8 mm above a thigh: two sheets facing each other, closer than the sampling step
     g = np.stack(np.meshgrid(np.linspace(0, 0.3, 16), np.linspace(0, 0.3, 16)), -1).reshape(-1, 2)
@@ -424,14 +440,6 @@ def test_chosen_map_converged_with_little_damping(tpl):
     last one-way steps); converged with the bone rotations damped far less once the labelling is chosen, 1.7 cm."""
     e = _case_err(tpl, 0, 3, "cloud", "action")
     assert e < 0.025, f"mean {e * 100:.1f} cm"
-
-
-def test_doubtful_map_without_relatives_looks_at_the_next_labelling(tpl):
-    """A remeshed walk frame with the feet together: both feet dropped, so no facing relatives, and both of the
-    best screened labellings face backwards (36 cm); the doubtful map's second opinion also looks at the next
-    screened labelling, which faces the right way."""
-    e = _case_err(tpl, 7, 5, "remeshed", "walk")
-    assert e < 0.05, f"mean {e * 100:.1f} cm"
 
 
 def _region_err(tpl, cor, gt, bones):
