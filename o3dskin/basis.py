@@ -39,7 +39,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
-from .geometry import (GeometryError, Shape, _voxel_representatives, as_shape, farthest_point_sample,
+from .geometry import (GeometryError, _voxel_representatives, as_shape, farthest_point_sample,
                        mesh_components, vertex_areas)
 
 __all__ = ["SpectralBasis", "BasisError", "compute_basis", "cached_basis", "default_cache_dir", "hks", "wks",

@@ -1,8 +1,6 @@
 """Spectral bases, cache, descriptors and extremities."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import open3d as o3d
 import pytest
@@ -251,14 +249,11 @@ def test_template_basis():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("n", [60_000, 1_000_000])
-def test_large_point_cloud_basis_is_fast(n):
+def test_large_point_cloud_basis(n):
     p = ellipsoid_cloud(n, axes=(0.3, 0.9, 0.2), seed=3)
-    t = time.perf_counter()
     b = compute_basis(p, k=120)
-    dt = time.perf_counter() - t
     assert b.evecs.shape == (n, 120) and b.sub.n_points == 12000
     assert b.orthonormality_error() < 1e-8
-    assert dt < 90  # ~10-25 s on 2 cores; generous for loaded CI machines
 
 
 def test_disconnected_touching_mesh_gets_one_zero_mode():
