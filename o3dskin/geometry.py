@@ -527,7 +527,7 @@ def _coherent_order(points: np.ndarray, cells: int = 200) -> np.ndarray:
     return np.argsort((q[:, 1] * dims[0] + q[:, 0]) * dims[2] + q[:, 2], kind="stable")
 
 
-def query_coherent(tree: cKDTree, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def _query_coherent(tree: cKDTree, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """``tree.query(queries, k, workers=-1)``, the same distances and indices, faster for many queries: they
     are answered in a spatially coherent order (a 1M-point cloud's 17 nearest neighbours: 7.6 -> 3.3 s on
     2 cores; a random order makes every query miss the cache)."""
@@ -544,7 +544,7 @@ def _knn(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tuple[np.nd
     """(distances, indices) (n, k) of the k nearest *other* points."""
     k = min(k, len(points) - 1)
     tree = tree if tree is not None else cKDTree(points)
-    d, i = query_coherent(tree, points, k + 1)
+    d, i = _query_coherent(tree, points, k + 1)
     return d[:, 1:], i[:, 1:]
 
 
@@ -840,7 +840,7 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             nr = _point_cloud_normals(R, None, True, report, _knn(R, neighbours.shape[1])[1], orient_max, dense_max)
             report["normals"] = (f"estimated on a voxel sample of {len(R)} points (PCA of {neighbours.shape[1] + 1} "
                                  f"nearest), each point its nearest sample point's")
-            return nr[query_coherent(cKDTree(R), points, 1)[1]]
+            return nr[_query_coherent(cKDTree(R), points, 1)[1]]
         normals = estimate_point_normals(points, neighbours)
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
         # consistent orientation (Hoppe's MST, Open3D), on a voxel-grid subsample for large clouds
@@ -856,7 +856,7 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
             # avoids copying the orientation from the opposite side of thin parts
             Q = points[sub]
-            _, nb = query_coherent(cKDTree(Q), points, 4)
+            _, nb = _query_coherent(cKDTree(Q), points, 4)
             off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], sn[nb]))
             best = nb[np.arange(n), np.argmin(off, axis=1)]
             sg = np.sign(np.einsum("ij,ij->i", normals, sn[best]))
@@ -964,7 +964,7 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         raise ValueError(f"clean: merge_tol must be >= 0, got {merge_tol}")
     # a point cloud's neighbours (itself and 16 more) serve the merge and, when nothing merges, the components
     # and the tangent planes
-    knn_all = query_coherent(cKDTree(P), P, 17) if not was_mesh and len(P) > 17 else None
+    knn_all = _query_coherent(cKDTree(P), P, 17) if not was_mesh and len(P) > 17 else None
     rep = _merge_duplicates(P, rel * diag, knn_all)
     # `pos` maps every current point to its slot in the working arrays
     uniq = np.flatnonzero(rep == np.arange(len(P)))

@@ -335,14 +335,14 @@ def test_dense_cloud_normals_from_a_voxel_sample():
 def test_coherent_queries_answer_like_the_tree():
     from scipy.spatial import cKDTree
 
-    from o3dskin.geometry import query_coherent
+    from o3dskin.geometry import _query_coherent
 
     rng = np.random.default_rng(6)
     pts, q = rng.random((30_000, 3)), rng.random((60_000, 3))
     tree = cKDTree(pts)
     for k in (1, 5):
         d0, i0 = tree.query(q, k=k)
-        d1, i1 = query_coherent(tree, q, k)
+        d1, i1 = _query_coherent(tree, q, k)
         assert np.array_equal(d0, d1) and np.array_equal(i0, i1)
 
 
