@@ -240,19 +240,25 @@ def label_hypotheses(DT, DS, aT, aS, n_keep: int = 2, sides: bool = False) -> li
     return out
 
 
+def _best_triple(DT, DS, rootT: float, rootS: float, aT, aS, roles: tuple) -> np.ndarray:
+    """The triple of candidates for the tip ``roles`` (head first) whose geodesic distances (in units of
+    sqrt(area), a shortcut only shortens them: counted half) and area profiles best match the template's."""
+    m = len(DS)
+    a, b, c = roles
+    trip = np.array(list(itertools.permutations(range(m), 3)))
+    ref = np.log(np.array([DT[a, b], DT[a, c], DT[b, c]]) / rootT)
+    x = np.log(np.maximum(np.stack([DS[trip[:, 0], trip[:, 1]], DS[trip[:, 0], trip[:, 2]],
+                                    DS[trip[:, 1], trip[:, 2]]], 1), 1e-9) / rootS) - ref
+    cost = np.where(x > 0, x, -_LAB_NEG * x).sum(1) + _LAB_BLOB * _profile_cost(aS[trip], aT[list(roles)]).sum(1)
+    return trip[int(np.argmin(cost))]
+
+
 def core_labellings(DT, DS, rootT: float, rootS: float, aT, aS) -> list[np.ndarray]:
     """Head and feet only, for bodies whose hands are no extremities (resting on the thighs, on the hips): the
     (head, foot, foot) triple of candidates whose geodesic distances (in units of sqrt(area), a shortcut only
     shortens them: counted half) and area profiles best match the template's, and the same with the feet
     swapped. Hands are -1. Head and feet are the tips that touching limbs hardly spoil."""
-    m = len(DS)
-    roles = [0, 3, 4]
-    trip = np.array(list(itertools.permutations(range(m), 3)))
-    ref = np.log(np.array([DT[0, 3], DT[0, 4], DT[3, 4]]) / rootT)
-    x = np.log(np.maximum(np.stack([DS[trip[:, 0], trip[:, 1]], DS[trip[:, 0], trip[:, 2]],
-                                    DS[trip[:, 1], trip[:, 2]]], 1), 1e-9) / rootS) - ref
-    cost = np.where(x > 0, x, -_LAB_NEG * x).sum(1) + _LAB_BLOB * _profile_cost(aS[trip], aT[roles]).sum(1)
-    h, f1, f2 = trip[int(np.argmin(cost))]
+    h, f1, f2 = _best_triple(DT, DS, rootT, rootS, aT, aS, (0, 3, 4))
     return [np.array([h, -1, -1, f1, f2]), np.array([h, -1, -1, f2, f1])]
 
 
@@ -261,14 +267,7 @@ def upper_labellings(DT, DS, rootT: float, rootS: float, aT, aS) -> list[np.ndar
     with the feet passing each other: one tip for both): the (head, hand, hand) triple of candidates that best
     matches the template's, as :func:`core_labellings` does for head and feet, and the same with the hands
     swapped. Feet are -1: the legs start straight and the surface registration places them."""
-    m = len(DS)
-    roles = [0, 1, 2]
-    trip = np.array(list(itertools.permutations(range(m), 3)))
-    ref = np.log(np.array([DT[0, 1], DT[0, 2], DT[1, 2]]) / rootT)
-    x = np.log(np.maximum(np.stack([DS[trip[:, 0], trip[:, 1]], DS[trip[:, 0], trip[:, 2]],
-                                    DS[trip[:, 1], trip[:, 2]]], 1), 1e-9) / rootS) - ref
-    cost = np.where(x > 0, x, -_LAB_NEG * x).sum(1) + _LAB_BLOB * _profile_cost(aS[trip], aT[roles]).sum(1)
-    h, h1, h2 = trip[int(np.argmin(cost))]
+    h, h1, h2 = _best_triple(DT, DS, rootT, rootS, aT, aS, (0, 1, 2))
     return [np.array([h, h1, h2, -1, -1]), np.array([h, h2, h1, -1, -1])]
 
 
