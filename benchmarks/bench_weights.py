@@ -284,6 +284,9 @@ is the refined method with its second pass given the true rest-pose points (what
 per case), bases excluded (they are the correspondence step's). The "auto" rows measure `correspond()` as it
 was on that date; the second table keeps only the targets where it succeeded, to show the weight transfer itself.
 
+Figure (the seed's Figure 3: the true weights and each method's for five bones on a remeshed target, automatic
+map): `docs/figures/weights_methods.png` (`python benchmarks/bench_weights.py --figure docs/figures/weights_methods.png`).
+
 {md}
 """
     write_text(path, text)
