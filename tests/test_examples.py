@@ -145,3 +145,15 @@ def test_rigging_examples_with_the_real_rig(tmp_path, name, args):
         pytest.fail("o3dskin.rig.rig() does not exist yet")
     out = run_process(name, *args, cwd=tmp_path)
     assert out.strip()
+
+
+def test_images_the_docs_show_exist():
+    """Every image a document of the repository shows (``![...](path)``) is in the repository."""
+    import re
+
+    root = Path(__file__).resolve().parent.parent
+    docs = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    missing = [f"{d.name}: {m}" for d in docs
+               for m in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", d.read_text())
+               if not m.startswith("http") and not (d.parent / m).exists()]
+    assert not missing, missing
