@@ -1004,8 +1004,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         """One labelling: its ring pairs, the pose fit to them, unusable limbs dropped."""
         h, perm = item
         r = reg.copy()
-        core = perm[1] < 0  # head and feet only: both arms start hanging down
-        upper = perm[3] < 0  # head and hands only: both legs start straight
+        # tips a labelling leaves out (-1: head and feet only, both arms start hanging down; head and hands only,
+        # both legs start straight) are dropped from the start, with the torso rings
+        absent = [q for q in range(5) if perm[q] < 0]
         perm = np.where(perm < 0, perm[0], perm)
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
                                     ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]))
@@ -1019,15 +1020,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
             roles = np.concatenate([roles, np.full(rep * len(lm), -1)])
             tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
-        dropped = []
-        if core:
-            keep = ~np.isin(roles, (1, 2, 5))
+        dropped = [TIP_ROLES[q] for q in absent]
+        if absent:
+            keep = ~np.isin(roles, absent + [5])
             ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
-            dropped = ["hand_l", "hand_r"]
-        if upper:
-            keep = ~np.isin(roles, (3, 4, 5))
-            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
-            dropped = ["foot_l", "foot_r"]
         Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under, a head
         # fused with the hands raised onto it): its rings cannot fit; drop that limb (and the torso rings, whose
@@ -1035,7 +1031,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # three limbs keep their rings (after a foot was dropped, a stylised character's big head was dropped
         # instead of its other, unfit foot)
         kept = []
-        for _ in range(0 if core or upper else 2):
+        for _ in range(0 if absent else 2):
             med = np.array([np.median(dist[roles == q]) if np.any(roles == q) else 0.0 for q in range(6)])
             present = [q for q in range(1, 5) if np.any(roles == q)]
             worst = max(present + ([0] if np.any(roles == 0) and len(present) >= 3 and not dropped else []),
@@ -1184,8 +1180,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
     # a large target's candidates are compared on a random sample of its points (their mean confidences over
     # _PROBE_POINTS differ from the full ones by ~0.1%); only the chosen one embeds every point
-    probe = slice(None) if n <= _PROBE_POINTS else \
-        np.sort(np.random.default_rng(seed + 6).choice(n, _PROBE_POINTS, replace=False))
+    large = n > _PROBE_POINTS
+    probe = np.sort(np.random.default_rng(seed + 6).choice(n, _PROBE_POINTS, replace=False)) if large \
+        else slice(None)
 
     def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True):
         """---- 4. refinement (on a denser sample, unless ``resample`` is off) and embedding of the target (its
@@ -1209,9 +1206,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     # ---- 5. a second look at the arms: the chosen labelling and its facing relatives each with the hand they
     # dropped kept (a raised or bent arm, not a hand at the thigh); each look gets the full registration while the
     # choice is refined, and the one whose registered template explains the target best wins
-    n_probe = n if n <= _PROBE_POINTS else _PROBE_POINTS
+    n_probe = _PROBE_POINTS if large else n
     sub = np.random.default_rng(seed + 5).choice(n_probe, min(n_probe, _LOOK_POINTS), replace=False)  # in probe
-    look_idx = sub if n <= _PROBE_POINTS else probe[sub]  # ... in the target
+    look_idx = probe[sub] if large else sub  # ... in the target
 
     looks = []
     for x in [c] + list(rel):
@@ -1315,7 +1312,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         chosen = fin["reg"]
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False)
-    if n > _PROBE_POINTS:  # the choice's embedding of every target point
+    if large:  # the choice's embedding of every target point
         fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]
