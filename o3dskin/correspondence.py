@@ -510,7 +510,8 @@ _SECOND_OPINIONS = 3
 _RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
-_PROBE_POINTS = 200_000  # targets with more points: the candidates' confidences on this many, the choice's on all
+_PROBE_POINTS = 200_000  # targets with more points: their looks' points drawn from this many ...
+_COMPARE_POINTS = 20_000  # ... and the candidates' confidences compared on this many (the choice's on all)
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -1178,15 +1179,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
         return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm[idx], 1), 0.0, 1.0), tri, bary
 
-    # a large target's candidates are compared on a random sample of its points (their mean confidences over
-    # _PROBE_POINTS differ from the full ones by ~0.1%); only the chosen one embeds every point
+    # a large target's looks draw their points from a random sample of it; candidates' confidences are compared on
+    # another, smaller one (their means over _COMPARE_POINTS differ from the full ones by ~0.002, less than
+    # any two candidates compared apart); only the chosen one embeds every point
     large = n > _PROBE_POINTS
     probe = np.sort(np.random.default_rng(seed + 6).choice(n, _PROBE_POINTS, replace=False)) if large \
         else slice(None)
+    subset = n > _COMPARE_POINTS
+    compare = np.sort(np.random.default_rng(seed + 7).choice(n, _COMPARE_POINTS, replace=False)) if subset \
+        else slice(None)
 
-    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True):
-        """---- 4. refinement (on a denser sample, unless ``resample`` is off) and embedding of the target (its
-        ``probe`` points) on the template's surface."""
+    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True, threads=1):
+        """---- 4. refinement (on a denser sample, unless ``resample`` is off; each step on ``threads``) and
+        embedding of the target (its ``compare`` points) on the template's surface."""
         dense = resample and refine and _REFINE_POINTS != _REG_POINTS
         r = r0.resampled(_REFINE_POINTS, seed + 3) if dense else r0.copy()
         r.c[:] = shape_c
@@ -1196,10 +1201,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             for max_d, cmin, both_ways in steps:
                 Rw, trans, rms = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=_LAM_SHAPE_FINAL,
                                         lam_pose=lam_pose, solve_scale=True, shape_prior=_SHAPE_PRIOR_FINAL,
-                                        morph_prior=_MORPH_PRIOR, both_ways=both_ways)
+                                        morph_prior=_MORPH_PRIOR, both_ways=both_ways, threads=threads)
         posed_all, _, G = r.posed(Rw, trans)
         posed = posed_all[:nv]
-        conf, tri, bary = explained(posed, probe)
+        conf, tri, bary = explained(posed, compare)
         return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
                     conf=conf, rest=r.rest_vertices().copy(), scale=r.scale, reg=r)
 
@@ -1215,15 +1220,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         looks += [k for k in x.get("kept") or () if all(k is not y for y in looks)]
     looks = looks[:_HAND_LOOKS]
 
-    def look(x):
-        """Labelling ``x`` registered in full on a copy of ``reg``, with how well it explains the ``sub`` sample."""
+    def look(x, q_ref=None):
+        """Labelling ``x`` registered in full on a copy of ``reg``, with how well it explains the look sample; and
+        refined at once (:func:`finish`) if it explains it better than ``q_ref`` (it may be the one chosen: on the
+        same thread, while the other looks run)."""
         r2 = reg.copy()
         R2, t2 = full_fit(x, r2)
-        return r2, R2, t2, float(explained(r2.posed(R2, t2)[0][:nv], look_idx)[0].mean())
+        q = float(explained(r2.posed(R2, t2)[0][:nv], look_idx)[0].mean())
+        f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale) if q_ref is not None and q > q_ref else None
+        return r2, R2, t2, q, f2
 
     def refined(x):
         """Labelling ``x`` registered in full and refined (:func:`finish`)."""
-        r2, R2, t2, _ = look(x)
+        r2, R2, t2, _, _ = look(x)
         return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
     def better_look(q_ref, xs, looked, c, fin, key):
@@ -1233,22 +1242,23 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
         if qs[j] > q_ref:
-            r2, R2, t2, _ = looked[j]
-            f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
+            r2, R2, t2, _, f2 = looked[j]
+            if f2 is None:
+                f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean():
                 return xs[j], f2
         return c, fin
 
     if looks:
-        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-            fut = pool.submit(finish, reg, Rw, trans, shape_c, scale)
-            looked = list(pool.map(look, looks))
-            fin = fut.result()
         r1 = reg.copy()
         r1.c[:] = shape_c
         r1.scale = scale
         q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
+        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
+            fut = pool.submit(finish, reg, Rw, trans, shape_c, scale)
+            looked = list(pool.map(look, looks, [q0] * len(looks)))
+            fin = fut.result()
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     else:
         fin = finish(reg, Rw, trans, shape_c, scale)
@@ -1275,9 +1285,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
         elif alts:
+            q_ref = float(explained(fin["posed"], look_idx)[0].mean())
             with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-                looked = list(pool.map(look, alts))
-            c, fin = better_look(float(fin["conf"][sub].mean()), alts, looked, c, fin, "second_opinion")
+                looked = list(pool.map(look, alts, [q_ref] * len(alts)))
+            c, fin = better_look(q_ref, alts, looked, c, fin, "second_opinion")
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
         # head): the template is registered from the principal axes alone — long axis either way, facing four
@@ -1310,9 +1321,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # ---- 6. the choice made, its registration converged with little damping, last pairing target points
         # with the template only
         chosen = fin["reg"]
+        # (nothing runs beside it: each step on both cores)
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
-                     resample=False)
-    if large:  # the choice's embedding of every target point
+                     resample=False, threads=_WORKERS)
+    if subset:  # the choice's embedding of every target point
         fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]

@@ -167,6 +167,19 @@ def descendant_matrix(parents: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(B, B))
 
 
+_POOL = None
+
+
+def _two_threads():
+    """A two-thread pool shared by every registration (made on first use)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="o3dskin-fit")
+    return _POOL
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (broadcasting), without np.cross's per-call overhead."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
@@ -206,6 +219,7 @@ class LBSRegistration:
                 morph_basis = np.concatenate([mb, (Rg @ mb.reshape(len(mb), -1)).reshape(-1, *mb.shape[1:])])
         self.skel = skeleton
         self.S = (self.W @ descendant_matrix(skeleton.parents)).tocsr()  # (n, B) subtree weights
+        self._Sd = self.S.toarray()  # ... dense: every step gathers rows of it
         self.target_all = np.asarray(target, float)
         self.target_normals_all = np.asarray(target_normals, float)
         self._sample(max_points, seed)
@@ -295,7 +309,7 @@ class LBSRegistration:
             J = J + self.BmJ @ self.b
         return J
 
-    def posed(self, Rw: np.ndarray, trans: np.ndarray, rows: np.ndarray | None = None):
+    def posed(self, Rw: np.ndarray, trans: np.ndarray, rows: np.ndarray | None = None, _Wr=None):
         """(posed points, blended (n, 3, 4) transforms, (B, 4, 4) bone transforms) for world rotations ``Rw``;
         ``rows``: only those points (and their transforms), same values.
 
@@ -313,7 +327,7 @@ class LBSRegistration:
         G[:, :3, :3] = Rw
         G[:, :3, 3] = g
         G[:, 3, 3] = 1.0
-        Wr = self.W if rows is None else self.W[rows]
+        Wr = self.W if rows is None else (self.W[rows] if _Wr is None else _Wr)
         M = (Wr @ A.reshape(-1, 12)).reshape(-1, 3, 4)
         X = self._rest() if rows is None else self._rest()[rows]
         P = self.scale * (np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3])
@@ -329,15 +343,16 @@ class LBSRegistration:
         vn = self._vf @ fn
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
-    def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float, both_ways: bool = True):
+    def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float, both_ways: bool = True,
+              workers: int = 1):
         """(template vertex, target point, normal) pairs from both directions; ``both_ways=False``: target ->
         template only (the first part of the two-way list)."""
         tree_P = cKDTree(P[: self.ns], balanced_tree=False)  # built every step: the quick build pays
-        d1, i1 = tree_P.query(self.T)  # target -> template
+        d1, i1 = tree_P.query(self.T, workers=workers)  # target -> template
         ok1 = (d1 < max_dist) & (np.sum(Pn[i1] * self.Tn, 1) > cos_min)
         if not both_ways:
             return i1[ok1], self.T[ok1], self.Tn[ok1]
-        d2, j2 = self.tree_T.query(P[self.tsel])
+        d2, j2 = self.tree_T.query(P[self.tsel], workers=workers)
         ok2 = (d2 < max_dist) & (np.sum(Pn[self.tsel] * self.Tn[j2], 1) > cos_min)
         vi = np.concatenate([i1[ok1], self.tsel[ok2]])
         tp = np.concatenate([self.T[ok1], self.T[j2[ok2]]])
@@ -353,7 +368,8 @@ class LBSRegistration:
 
     def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
              anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False,
-             shape_prior: float = 0.0, morph_prior: float = 0.0, both_ways: bool = True):
+             shape_prior: float = 0.0, morph_prior: float = 0.0, both_ways: bool = True, threads: int = 1,
+             _fixed=None):
         """One Gauss-Newton step; returns updated (Rw, trans) and the rms residual.
 
         ``pairs=None``: point-to-plane on closest-point pairs (both directions) within ``max_dist`` whose normals
@@ -366,13 +382,14 @@ class LBSRegistration:
         not an inflated shape, takes a body's size.  ``morph_prior > 0``: also solve the body-shape model's
         coefficients (with or without the free-form displacement of ``solve_shape``), under a unit Gaussian prior
         of that weight. ``both_ways=False``: closest-point pairs from the target to the template only (no template
-        vertex is pulled toward the target where the target has no data).
+        vertex is pulled toward the target where the target has no data). ``threads=2``: for a step no other
+        runs beside, its nearest neighbours and normal equations on two threads (the same step up to rounding).
         """
         if pairs is None:
             P, M, G = self.posed(Rw, trans)
-        else:  # fixed pairs: only their template points are posed
-            rows, local = np.unique(np.asarray(pairs[0]), return_inverse=True)
-            P, M, G = self.posed(Rw, trans, rows)
+        else:  # fixed pairs: only their template points are posed (``_fixed``: their rows, computed once)
+            rows, local, Wr = self._fixed_rows(pairs[0]) if _fixed is None else _fixed
+            P, M, G = self.posed(Rw, trans, rows, Wr)
 
         def fixed(li, v0, t0, scale):
             m = len(v0)
@@ -382,7 +399,7 @@ class LBSRegistration:
 
         if pairs is None:
             Pn = self.vertex_normals(P, self.F)
-            vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min, both_ways)
+            vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min, both_ways, threads)
             rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
             if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
                 av0 = np.asarray(anchors[0])
@@ -402,43 +419,22 @@ class LBSRegistration:
         s = self.scale
         heads = s * G[:, :3, 3]
         sw = np.sqrt(rw)
-        Sw = self.S[vi].toarray() * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
-        # rotation of bone b: d(p . n)/d omega_b = S_ib (p_i - h_b) x n_i = S_ib (p_i x n_i - h_b x n_i), with
-        # h_b x n_i = n_i K_b (K_b the transposed cross-product matrix of h_b): one matrix product for all
-        K = np.zeros((3, B, 3))
-        K[0, :, 1], K[0, :, 2] = heads[:, 2], -heads[:, 1]
-        K[1, :, 0], K[1, :, 2] = -heads[:, 2], heads[:, 0]
-        K[2, :, 0], K[2, :, 1] = heads[:, 1], -heads[:, 0]
-        Jrot = (nn @ K.reshape(3, 3 * B)).reshape(m, B, 3)
-        np.subtract(_cross(Pv, nn)[:, None, :], Jrot, out=Jrot)
-        Jrot *= Sw[:, :, None]
-        cols = [Jrot.reshape(m, 3 * B), (s * sw)[:, None] * nn]
         use_free = solve_shape and self.Phi is not None
         use_morph = morph_prior > 0 and self.Bm is not None
-        if use_free or use_morph:
-            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", M[li, :, :3], nn)  # (m, 3) = s R^T n (weighted)
-            uS = None
-            if use_morph or self.JPhi is not None:
-                # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
-                # (m, 3, B) sensitivity of each pair to the rest joints of the bones that move it (weighted)
-                Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                uS = (nn @ (s * np.transpose(Rp - Rw, (1, 2, 0))).reshape(3, 3 * B)).reshape(m, 3, B)
-                uS *= Sw[:, None, :]
-        if use_free:
-            Jc = a[:, :, None] * self.Phi[vi][:, None, :]  # (m, 3, k): the vertex's own displacement
-            if self.JPhi is not None:
-                Jc += (uS.reshape(3 * m, B) @ self.JPhi).reshape(m, 3, -1)  # ... and the joints'
-            cols.append(Jc.reshape(m, -1))  # order (axis, k)
-        if use_morph:
-            Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])  # (m, M): the vertex's own displacement ...
-            cols.append(Jm + uS.reshape(m, -1) @ self._BmJ_cb)  # ... and the joints'
-        if solve_scale:
-            cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
-        Jw = np.hstack(cols)  # the Jacobian, each row times its pair's sqrt weight
-        A = Jw.T @ Jw
-        g = Jw.T @ (r * sw)
+        per_pair = (vi, li, Pv, nn, sw, r)
+        shared = (M, Rw, heads, use_free, use_morph, solve_scale)
+        if threads > 1 and m >= 2000:
+            # the two halves of the pairs at once (numpy releases the GIL on large arrays): the same sums up to
+            # rounding
+            h = m // 2
+            halves = [tuple(x[:h] for x in per_pair), tuple(x[h:] for x in per_pair)]
+            (A, g), (A2, g2) = _two_threads().map(lambda half: self._normal_equations(half, *shared), halves)
+            A += A2
+            g += g2
+        else:
+            A, g = self._normal_equations(per_pair, *shared)
         scale = float(rw.sum())
-        reg = np.zeros(Jw.shape[1])
+        reg = np.zeros(len(A))
         reg[: 3 * B] = lam_pose * scale
         reg[3 * B: 3 * B + 3] = 1e-6 * scale
         if use_free:
@@ -477,15 +473,64 @@ class LBSRegistration:
         rms = float(np.sqrt(np.average(r ** 2, weights=rw)))
         return newRw, trans, rms
 
+    def _normal_equations(self, per_pair, M, Rw, heads, use_free, use_morph, solve_scale):
+        """(J^T J, J^T r) of the pairs ``per_pair`` = (template vertex, its row of the posed arrays ``M``, posed
+        point, target normal, sqrt weight, residual); columns: bone rotations, translation, free-form shape, morph
+        coefficients, scale."""
+        vi, li, Pv, nn, sw, r = per_pair
+        m = len(vi)
+        B = self.skel.n_bones
+        s = self.scale
+        Sw = self._Sd[vi] * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
+        # rotation of bone b: d(p . n)/d omega_b = S_ib (p_i - h_b) x n_i = S_ib (p_i x n_i - h_b x n_i), with
+        # h_b x n_i = n_i K_b (K_b the transposed cross-product matrix of h_b): one matrix product for all
+        K = np.zeros((3, B, 3))
+        K[0, :, 1], K[0, :, 2] = heads[:, 2], -heads[:, 1]
+        K[1, :, 0], K[1, :, 2] = -heads[:, 2], heads[:, 0]
+        K[2, :, 0], K[2, :, 1] = heads[:, 1], -heads[:, 0]
+        Jrot = (nn @ K.reshape(3, 3 * B)).reshape(m, B, 3)
+        np.subtract(_cross(Pv, nn)[:, None, :], Jrot, out=Jrot)
+        Jrot *= Sw[:, :, None]
+        cols = [Jrot.reshape(m, 3 * B), (s * sw)[:, None] * nn]
+        if use_free or use_morph:
+            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", M[li, :, :3], nn)  # (m, 3) = s R^T n (weighted)
+            uS = None
+            if use_morph or self.JPhi is not None:
+                # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
+                # (m, 3, B) sensitivity of each pair to the rest joints of the bones that move it (weighted)
+                Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
+                uS = (nn @ (s * np.transpose(Rp - Rw, (1, 2, 0))).reshape(3, 3 * B)).reshape(m, 3, B)
+                uS *= Sw[:, None, :]
+        if use_free:
+            Jc = a[:, :, None] * self.Phi[vi][:, None, :]  # (m, 3, k): the vertex's own displacement
+            if self.JPhi is not None:
+                Jc += (uS.reshape(3 * m, B) @ self.JPhi).reshape(m, 3, -1)  # ... and the joints'
+            cols.append(Jc.reshape(m, -1))  # order (axis, k)
+        if use_morph:
+            Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])  # (m, M): the vertex's own displacement ...
+            cols.append(Jm + uS.reshape(m, -1) @ self._BmJ_cb)  # ... and the joints'
+        if solve_scale:
+            cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
+        Jw = np.hstack(cols)  # the Jacobian, each row times its pair's sqrt weight
+        A = Jw.T @ Jw
+        g = Jw.T @ (r * sw)
+        return A, g
+
+    def _fixed_rows(self, ids):
+        """(posed rows, each pair's row among them, their skinning weights) of fixed pairs' template points."""
+        rows, local = np.unique(np.asarray(ids), return_inverse=True)
+        return rows, local, self.W[rows]
+
     def fit_pairs(self, poses, trans, template_ids, target_points, scales=(0.15, 0.08, 0.04), iters: int = 3,
                   lam_pose: float = 1e-3, solve_scale: bool = False):
         """Pose the template onto fixed (template vertex, target point) pairs, robustly (coarse to fine)."""
         Rw = world_from_relative(self.skel.parents, axis_angle_to_matrix(poses))
         trans = np.asarray(trans, float).copy()
+        fixed = self._fixed_rows(template_ids)
         for s in scales:
             for _ in range(iters):
                 Rw, trans, _ = self.step(Rw, trans, s, -1.0, lam_pose=lam_pose, pairs=(template_ids, target_points),
-                                         solve_scale=solve_scale)
+                                         solve_scale=solve_scale, _fixed=fixed)
         return matrix_to_axis_angle(relative_from_world(self.skel.parents, Rw)), trans
 
     def fit(self, poses, trans, schedule=((0.15, 0.0, 6), (0.06, 0.3, 6), (0.03, 0.5, 6)), shape_iters: int = 0,

@@ -113,14 +113,15 @@ def test_point_cloud_of_a_known_case(tpl):
 
 
 def test_large_target_compared_on_a_sample(tpl, monkeypatch):
-    """Above _PROBE_POINTS target points the candidates' confidences come from a random sample of them: the map
-    (of every point) hardly moves."""
+    """Above _COMPARE_POINTS target points the candidates' confidences come from a random sample of them, above
+    _PROBE_POINTS their looks' points too: the map (of every point) hardly moves, and every point is embedded."""
     import o3dskin.correspondence as corr_mod
 
     c = Generator(3).case(0, kind="cloud", style="raised", n_points=20000)
     sh = clean(as_shape(c.points, None))
     full = correspond(tpl, sh)
-    monkeypatch.setattr(corr_mod, "_PROBE_POINTS", 5000)
+    monkeypatch.setattr(corr_mod, "_PROBE_POINTS", 8000)
+    monkeypatch.setattr(corr_mod, "_COMPARE_POINTS", 5000)
     part = correspond(tpl, sh)
     gt = c.template_points[sh.index_map]
     assert part.confidence.shape == (sh.n_points,) and part.template_points.shape == (sh.n_points, 3)
