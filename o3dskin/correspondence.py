@@ -1285,9 +1285,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
         elif alts:
+            # (not refined on their threads as they finish, as the hand looks are: three alternatives on two
+            # threads, often all better than the doubtful choice, would be refined all three where one is kept)
             q_ref = float(explained(fin["posed"], look_idx)[0].mean())
             with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-                looked = list(pool.map(look, alts, [q_ref] * len(alts)))
+                looked = list(pool.map(look, alts))
             c, fin = better_look(q_ref, alts, looked, c, fin, "second_opinion")
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
