@@ -50,7 +50,9 @@ def main():
         plan = [(a.seed, i, kind, styles[i % len(styles)], None, i) for kind in ("same", "remeshed", "cloud")
                 for i in range(a.n)]
     rows = []
-    correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)  # warm the template's cached spectral data
+    ref = clean(as_shape(tpl.vertices, tpl.faces))
+    correspond(tpl, ref, shared_topology=False)  # warm the template's cached spectral data
+    ref_times = [reference_time(tpl, ref)]  # the machine's speed now (it varies by up to ~1.5x within a day)
     for seed, i, kind, style, npts, cseed in plan:
         c = Generator(seed).case(i, kind=kind, style=style, n_points=npts)
         t0 = time.perf_counter()
@@ -63,8 +65,10 @@ def main():
         rows.append((kind, c.style, sh.n_points, e.mean() * 100, float(np.mean(em < e)), dt))
         print(f"{kind:9s} {c.style:8s} {sh.n_points:6d} pts  err {e.mean()*100:6.2f} cm  "
               f"flipped {np.mean(em < e):5.2f}  {dt:5.1f} s", flush=True)
-    print("\n| kind | cases | mean error (cm) | median case error (cm) | flipped targets (>50% points) | time / case (s, median) |")
-    print("|---|---|---|---|---|---|")
+    ref_times.append(reference_time(tpl, ref))
+    print("\n| kind | cases | mean error (cm) | median case error (cm) | flipped targets (>50% points) | time / case (s, median) "
+          "| time / case (s, max) |")
+    print("|---|---|---|---|---|---|---|")
     groups = [(f"cloud {n // 1000}k", lambda x, n=n: x[0] == "cloud" and x[2] == n) for n in (3000, 8000)] \
         if a.sparse else [(k, lambda x, k=k: x[0] == k) for k in ("same", "remeshed", "cloud")]
     for kind, sel in groups:
@@ -74,7 +78,22 @@ def main():
         err = np.array([x[3] for x in r])
         fl = np.array([x[4] for x in r])
         t = np.array([x[5] for x in r])
-        print(f"| {kind} | {len(r)} | {err.mean():.2f} | {np.median(err):.2f} | {int(np.sum(fl > 0.5))} | {np.median(t):.1f} |")
+        print(f"| {kind} | {len(r)} | {err.mean():.2f} | {np.median(err):.2f} | {int(np.sum(fl > 0.5))} | {np.median(t):.1f} "
+              f"| {t.max():.1f} |")
+    t = np.array([x[5] for x in rows])
+    print(f"\nall {len(rows)} cases: time median {np.median(t):.2f} s, max {t.max():.2f} s, {int(np.sum(t > 3.0))} over 3 s; "
+          f"reference case (the template onto itself, automatic map) {ref_times[0]:.2f} s before and "
+          f"{ref_times[1]:.2f} s after (the machine's speed)")
+
+
+def reference_time(tpl, ref) -> float:
+    """Wall time of a fixed workload: the template mapped onto itself by the automatic map (best of 2)."""
+    ts = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        correspond(tpl, ref, shared_topology=False)
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
 
 
 def million(tpl, seed: int) -> None:
