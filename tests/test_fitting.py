@@ -181,3 +181,44 @@ def test_one_way_steps_leave_a_part_without_data_where_it_is():
         off[both_ways] = np.linalg.norm(reg.posed(Rw, trans)[0][:n] - tpl.vertices, axis=1)[hand].mean()
     assert off[True] > 0.004  # pulled by the pairs from the template side
     assert off[False] < 1e-6
+
+
+def test_two_thread_step_is_the_one_thread_step(monkeypatch):
+    """``threads=2`` (a step with nothing beside it) splits the pairs' normal equations between two threads: the
+    same step up to rounding, with the free-form shape, the body-shape model and the scale all solved."""
+    import o3dskin.fitting as fitting_mod
+    from o3dskin.geometry import vertex_normals
+
+    pool = fitting_mod._two_threads()
+    splits = []
+    monkeypatch.setattr(fitting_mod, "_two_threads", lambda: splits.append(1) or pool)
+
+    tpl = load_template()
+    n = tpl.n_vertices
+    rng = np.random.default_rng(3)
+    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    sm = tpl.shape_model
+    P = tpl.vertices + rng.normal(scale=0.003, size=(n, 3))
+    kw = dict(shape_basis=Phi, shape_evals=np.ones(6), joint_regressor=joint_regressor(tpl), max_points=3000)
+    if sm is not None:
+        kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, P, vertex_normals(P, tpl.faces), **kw)
+    Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.02, size=(tpl.skeleton.n_bones, 3))))
+    out = {}
+    for threads in (1, 2):
+        r = reg.copy()
+        R2, t2 = Rw, np.zeros(3)
+        for _ in range(2):
+            R2, t2, rms = r.step(R2, t2, 0.1, 0.0, lam_pose=1e-4, solve_shape=True, lam_shape=1e-3, solve_scale=True,
+                                 morph_prior=1e-6 if sm is not None else 0.0, threads=threads)
+        assert np.isfinite(rms)
+        out[threads] = (R2, t2, r.c.copy(), r.scale, None if r.b is None else r.b.copy())
+    assert len(splits) == 2  # the two-thread steps did split their pairs
+    (R1, t1, c1, s1, b1), (R2, t2, c2, s2, b2) = out[1], out[2]
+    assert np.abs(R1 - Rw).max() > 1e-4  # the steps did move the bones
+    np.testing.assert_allclose(R2, R1, atol=1e-9)
+    np.testing.assert_allclose(t2, t1, atol=1e-9)
+    np.testing.assert_allclose(c2, c1, atol=1e-9)
+    assert abs(s2 - s1) < 1e-9
+    if b1 is not None:
+        np.testing.assert_allclose(b2, b1, atol=1e-9)
