@@ -35,6 +35,9 @@ def main():
                          "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--sparse", action="store_true",
                     help="the main set's --n point-cloud cases instead, sampled with 3000 and with 8000 points")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="time each case this many times (the same map each time) and report the fastest, with the "
+                         "first run's time beside it: the machine's speed drifts by up to ~1.5x")
     a = ap.parse_args()
     tpl = load_template()
     if a.million:
@@ -55,16 +58,24 @@ def main():
     ref_times = [reference_time(tpl, ref)]  # the machine's speed now (it varies by up to ~1.5x within a day)
     for seed, i, kind, style, npts, cseed in plan:
         c = Generator(seed).case(i, kind=kind, style=style, n_points=npts)
-        t0 = time.perf_counter()
-        sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
-        cor = correspond(tpl, sh, seed=cseed, shared_topology=not a.general)
-        dt = time.perf_counter() - t0
+        times = []
+        for rep in range(max(1, a.repeat)):
+            t0 = time.perf_counter()
+            sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
+            cor = correspond(tpl, sh, seed=cseed, shared_topology=not a.general)
+            times.append(time.perf_counter() - t0)
+            if rep == 0:
+                first = cor.template_points
+            elif not np.array_equal(cor.template_points, first):
+                raise RuntimeError(f"{kind} {c.style}: a repeated run gave another map")
+        dt = min(times)
         gt = c.template_points[sh.index_map]
         e = np.linalg.norm(cor.template_points - gt, axis=1)
         em = np.linalg.norm(cor.template_points - gt * np.array([-1.0, 1.0, 1.0]), axis=1)
-        rows.append((kind, c.style, sh.n_points, e.mean() * 100, float(np.mean(em < e)), dt))
+        rows.append((kind, c.style, sh.n_points, e.mean() * 100, float(np.mean(em < e)), dt, times[0]))
         print(f"{kind:9s} {c.style:8s} {sh.n_points:6d} pts  err {e.mean()*100:6.2f} cm  "
-              f"flipped {np.mean(em < e):5.2f}  {dt:5.1f} s", flush=True)
+              f"flipped {np.mean(em < e):5.2f}  {dt:5.1f} s" + (f" (first run {times[0]:.1f} s)" if len(times) > 1 else ""),
+              flush=True)
     ref_times.append(reference_time(tpl, ref))
     print("\n| kind | cases | mean error (cm) | median case error (cm) | flipped targets (>50% points) | time / case (s, median) "
           "| time / case (s, max) |")
@@ -81,6 +92,10 @@ def main():
         print(f"| {kind} | {len(r)} | {err.mean():.2f} | {np.median(err):.2f} | {int(np.sum(fl > 0.5))} | {np.median(t):.1f} "
               f"| {t.max():.1f} |")
     t = np.array([x[5] for x in rows])
+    if a.repeat > 1:
+        t1 = np.array([x[6] for x in rows])
+        print(f"\nfastest of {a.repeat} runs per case (the table); first runs alone: median {np.median(t1):.2f} s, "
+              f"max {t1.max():.2f} s, {int(np.sum(t1 > 3.0))} over 3 s")
     print(f"\nall {len(rows)} cases: time median {np.median(t):.2f} s, max {t.max():.2f} s, {int(np.sum(t > 3.0))} over 3 s; "
           f"reference case (the template onto itself, automatic map) {ref_times[0]:.2f} s before and "
           f"{ref_times[1]:.2f} s after (the machine's speed)")
