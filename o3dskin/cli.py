@@ -175,7 +175,8 @@ def cmd_rig(a) -> int:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", UserWarning)
             r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar,
-                       skeleton_method=a.skeleton, shared_topology=not a.ignore_topology)
+                       skeleton_method=a.skeleton, shared_topology=not a.ignore_topology,
+                       hand_search=a.hand_search)
     except ValueError as e:
         msg = _one_line(e)
         if "pass scale=" in msg:  # the units check: say it the command line's way
@@ -351,6 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ignore-topology", action="store_true",
                    help="map a target with the template's own vertices and triangles automatically too (it is "
                         "otherwise mapped vertex for vertex)")
+    r.add_argument("--hand-search", action="store_true",
+                   help="also try each registered hand turned about its wrist and keep the turn that fits the "
+                        "target better: better hands and fingers on noisy scans, 1-2 s slower")
     r.add_argument("--scale", type=float, default=None,
                    help="multiply the target's coordinates by this first: o3dskin works in metres (0.001 for a "
                         "scan in millimetres, 0.01 for centimetres); the rig is written in metres")

@@ -369,7 +369,7 @@ class LBSRegistration:
     def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
              anchors=None, anchor_weight: float = 1.0, anchor_scale: float = 0.05, solve_scale: bool = False,
              shape_prior: float = 0.0, morph_prior: float = 0.0, both_ways: bool = True, threads: int = 1,
-             _fixed=None):
+             lam_bones: np.ndarray | None = None, lam_trans: float | None = None, _fixed=None):
         """One Gauss-Newton step; returns updated (Rw, trans) and the rms residual.
 
         ``pairs=None``: point-to-plane on closest-point pairs (both directions) within ``max_dist`` whose normals
@@ -382,8 +382,10 @@ class LBSRegistration:
         not an inflated shape, takes a body's size.  ``morph_prior > 0``: also solve the body-shape model's
         coefficients (with or without the free-form displacement of ``solve_shape``), under a unit Gaussian prior
         of that weight. ``both_ways=False``: closest-point pairs from the target to the template only (no template
-        vertex is pulled toward the target where the target has no data). ``threads=2``: for a step no other
-        runs beside, its nearest neighbours and normal equations on two threads (the same step up to rounding).
+        vertex is pulled toward the target where the target has no data). ``lam_bones`` (B,): each bone's damping
+        times ``lam_pose`` (a large value holds a bone still), ``lam_trans`` the translation's. ``threads=2``: for
+        a step no other runs beside, its nearest neighbours and normal equations on two threads (the same step up
+        to rounding).
         """
         if pairs is None:
             P, M, G = self.posed(Rw, trans)
@@ -435,8 +437,8 @@ class LBSRegistration:
             A, g = self._normal_equations(per_pair, *shared)
         scale = float(rw.sum())
         reg = np.zeros(len(A))
-        reg[: 3 * B] = lam_pose * scale
-        reg[3 * B: 3 * B + 3] = 1e-6 * scale
+        reg[: 3 * B] = lam_pose * scale if lam_bones is None else np.repeat(lam_pose * scale * lam_bones, 3)
+        reg[3 * B: 3 * B + 3] = (1e-6 if lam_trans is None else lam_trans) * scale
         if use_free:
             k = self.Phi.shape[1]
             ev = self.evals if self.evals is not None else np.ones(k)

@@ -518,3 +518,25 @@ def test_mislabelled_tips_relabelled_from_the_axes(tpl):
     assert cor.reliable
     e = _err(cor, c.template_points[sh.index_map])
     assert e.mean() < 0.08, f"mean {e.mean() * 100:.1f} cm"
+
+
+@pytest.mark.slow
+def test_hand_search_turns_a_misplaced_hand_back(tpl):
+    """Free, fully sampled hands registered 30-40 degrees off (fingers 8-12 cm from the truth) are turned back by
+    ``hand_search``: the hands' joints get closer to the truth, the rest of the map stays."""
+    from o3dskin.posing import bone_parts
+    from o3dskin.rig import skeleton_joints
+
+    c = Generator(0).case(4, kind="cloud", style="contact")
+    sh = clean(as_shape(c.points, None))
+    gt = c.template_points[sh.index_map]
+    hands = np.flatnonzero(np.char.startswith(bone_parts(tpl.skeleton).astype(str), "hand"))
+    out = {}
+    for hs in (False, True):
+        cor = correspond(tpl, sh, seed=4, hand_search=hs)
+        J = skeleton_joints(tpl, sh, cor, "auto")
+        out[hs] = (np.linalg.norm(J - c.joints, axis=1)[hands].mean(), _err(cor, gt).mean(), cor.info)
+    assert any(k.endswith("_search") for k in out[True][2]) and not any(k.endswith("_search") for k in out[False][2])
+    # measured: hand joints 69 -> 29 mm, map 1.10 -> 0.59 cm
+    assert out[True][0] < 0.6 * out[False][0], f"hand joints {out[False][0] * 1000:.0f} -> {out[True][0] * 1000:.0f} mm"
+    assert out[True][1] < out[False][1] + 0.002
