@@ -354,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "otherwise mapped vertex for vertex)")
     r.add_argument("--hand-search", action="store_true",
                    help="also try each registered hand turned about its wrist and keep the turn that fits the "
-                        "target better: better hands and fingers on noisy scans, 1-2 s slower")
+                        "target better: better hands and fingers on noisy scans, ~1.5 s slower")
     r.add_argument("--scale", type=float, default=None,
                    help="multiply the target's coordinates by this first: o3dskin works in metres (0.001 for a "
                         "scan in millimetres, 0.01 for centimetres); the rig is written in metres")

@@ -521,8 +521,8 @@ SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (templ
 # off) although the target's hand is fully sampled and free: the refinement's pairs cannot turn it back. Each
 # hand is tried turned about its wrist (about the forearm axis and two axes across it, +-35 degrees, and +-70
 # about the forearm), each turn refitted with only the hand's bones free on the target points near the wrist
-# (within 0.8 x the hand's reach); a turn that explains those points better by _HAND_MARGIN is kept; twice, so a
-# 50-degree error can be undone in two turns. Starting the three worst clouds' hands from their true rotation
+# (within 0.8 x the hand's reach); a turn that explains those points better by _HAND_MARGIN is kept; a hand that
+# turned is searched once more (a 50-degree error can be undone in two turns; a third round changed nothing). Starting the three worst clouds' hands from their true rotation
 # instead gave the whole target a higher confidence: the energy prefers the right hand, its basin is the problem
 _HAND_ROUNDS = 2
 _HAND_TURN = np.radians(35.0)
@@ -545,8 +545,9 @@ def _hand_turns(axis: np.ndarray) -> list:
     return rots
 
 
-def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed):
-    """---- 7. one round of the hands' search (see _HAND_ROUNDS) on the finished registration ``fin``."""
+def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand_l", "hand_r")):
+    """---- 7. one round of the hands' search (see _HAND_ROUNDS) on the finished registration ``fin``, for the
+    hands ``sides``; returns the registration and the hands it turned."""
     from concurrent.futures import ThreadPoolExecutor
 
     from .posing import bone_parts
@@ -556,8 +557,8 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed):
     nv = out["reg"].ns
     W = sp.csr_matrix(weights)
     B = skel.n_bones
-    changed = False
-    for side in ("hand_l", "hand_r"):
+    changed = []
+    for side in sides:
         chain = np.flatnonzero(parts == side)
         if len(chain) == 0:
             continue
@@ -604,11 +605,11 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed):
             q, R2, t2, r = cands[j]
             posed_all, _, G = r.posed(R2, t2)
             out.update(Rw=R2, trans=t2, posed=posed_all[:nv], joints=r.scale * G[:, :3, 3])
-            changed = True
+            changed.append(side)
     if changed:
         conf, tri, bary = explained(out["posed"], slice(None))
         out.update(conf=conf, tri=tri, bary=bary)
-    return out
+    return out, tuple(changed)
 
 
 def _ancestors(parents, q):
@@ -1014,7 +1015,7 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
     ``hand_search``: after everything else, each registered hand is tried turned about its wrist and refitted
     alone, and kept turned where it explains the target near it better (a hand that settled 30-50 degrees off,
     its fingers 8-16 cm from the truth). Better hands on noisy clouds (the benchmark's clouds: joints 15.3 / 55.0
-    -> 12.1 / 42.2 mm mean / max, map 0.72 -> 0.65 cm), about 1-2 s more on a 50k-point cloud; off by default.
+    -> 12.0 / 42.2 mm mean / max, map 0.72 -> 0.65 cm), about 1.5 s more on a 50k-point cloud; off by default.
     """
     from .basis import _blas_single_thread
 
@@ -1443,8 +1444,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine and hand_search:
         # ---- 7. each hand turned a few ways about its wrist, refitted alone, kept turned where it explains the
         # target near it better
-        for _ in range(_HAND_ROUNDS):
-            fin = _refit_hands(fin, P, nrm, skel, template.weights, explained, info, seed)
+        sides = ("hand_l", "hand_r")
+        for _ in range(_HAND_ROUNDS):  # a hand left as it was would be left so again: searched no more
+            fin, sides = _refit_hands(fin, P, nrm, skel, template.weights, explained, info, seed, sides)
+            if not sides:
+                break
     if subset:  # the choice's embedding of every target point
         fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
