@@ -519,8 +519,8 @@ SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (templ
 
 # the hands' search (step 7): a registered hand can settle turned 30-50 degrees from the truth (its fingers 8-16 cm
 # off) although the target's hand is fully sampled and free: the refinement's pairs cannot turn it back. Each
-# hand is tried turned about its wrist (about the forearm axis and two axes across it, +-35 degrees, and +-70
-# about the forearm), each turn refitted with only the hand's bones free on the target points near the wrist
+# hand is tried turned about its wrist (about the forearm axis and two axes across it, +-35 degrees; +-70 about
+# the forearm never won on the benchmark's clouds), each turn refitted with only the hand's bones free on the target points near the wrist
 # (within 0.8 x the hand's reach); a turn that explains those points better by _HAND_MARGIN is kept; a hand that
 # turned is searched once more (a 50-degree error can be undone in two turns; a third round changed nothing). Starting the three worst clouds' hands from their true rotation
 # instead gave the whole target a higher confidence: the energy prefers the right hand, its basin is the problem
@@ -540,9 +540,7 @@ def _hand_turns(axis: np.ndarray) -> list:
     u = np.cross(a, [0.0, 1.0, 0.0] if abs(a[1]) < 0.9 else [1.0, 0.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(a, u)
-    rots = [axis_angle_to_matrix(w * t) for w in (a, u, v) for t in (_HAND_TURN, -_HAND_TURN)]
-    rots += [axis_angle_to_matrix(a * t) for t in (2 * _HAND_TURN, -2 * _HAND_TURN)]
-    return rots
+    return [axis_angle_to_matrix(w * t) for w in (a, u, v) for t in (_HAND_TURN, -_HAND_TURN)]
 
 
 def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand_l", "hand_r")):
