@@ -510,7 +510,6 @@ _SECOND_OPINIONS = 3
 _RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
-_GT_HANDS = None
 _PROBE_POINTS = 200_000  # targets with more points: their looks' points drawn from this many ...
 _COMPARE_POINTS = 20_000  # ... and the candidates' confidences compared on this many (the choice's on all)
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
@@ -520,10 +519,11 @@ SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (templ
 # the hands' search (step 7): a registered hand can settle turned 30-50 degrees from the truth (its fingers 8-16 cm
 # off) although the target's hand is fully sampled and free: the refinement's pairs cannot turn it back. Each
 # hand is tried turned about its wrist (about the forearm axis and two axes across it, +-35 degrees; +-70 about
-# the forearm never won on the benchmark's clouds), each turn refitted with only the hand's bones free on the target points near the wrist
-# (within 0.8 x the hand's reach); a turn that explains those points better by _HAND_MARGIN is kept; a hand that
-# turned is searched once more (a 50-degree error can be undone in two turns; a third round changed nothing). Starting the three worst clouds' hands from their true rotation
-# instead gave the whole target a higher confidence: the energy prefers the right hand, its basin is the problem
+# the forearm never won on the benchmark's clouds), each turn refitted with only the hand's bones free on the
+# target points near the wrist (within 0.8 x the hand's reach); a turn that explains those points better by
+# _HAND_MARGIN is kept; a hand that turned is searched once more (a 50-degree error can be undone in two turns; a
+# third round changed nothing). Starting the three worst clouds' hands from their true rotation instead gave the
+# whole target a higher confidence: the energy prefers the right hand, its basin is the problem
 _HAND_ROUNDS = 2
 _HAND_TURN = np.radians(35.0)
 _HAND_RADIUS = 0.8
@@ -545,7 +545,7 @@ def _hand_turns(axis: np.ndarray) -> list:
 
 def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand_l", "hand_r")):
     """---- 7. one round of the hands' search (see _HAND_ROUNDS) on the finished registration ``fin``, for the
-    hands ``sides``; returns the registration and the hands it turned."""
+    hands ``sides``; returns the registration (its embedding not yet redone) and the hands it turned."""
     from concurrent.futures import ThreadPoolExecutor
 
     from .posing import bone_parts
@@ -560,7 +560,7 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand
         chain = np.flatnonzero(parts == side)
         if len(chain) == 0:
             continue
-        hb = int(min(chain, key=lambda q: len(_ancestors(skel.parents, q))))
+        hb = int(chain[~np.isin(skel.parents[chain], chain)][0])  # the hand bone itself: its parent is the forearm
         tv = np.flatnonzero(np.asarray(W[:, chain].sum(1)).ravel() > 0.5)
         if len(tv) < 20:  # a rig without a skinned hand there
             continue
@@ -604,18 +604,7 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand
             posed_all, _, G = r.posed(R2, t2)
             out.update(Rw=R2, trans=t2, posed=posed_all[:nv], joints=r.scale * G[:, :3, 3])
             changed.append(side)
-    if changed:
-        conf, tri, bary = explained(out["posed"], slice(None))
-        out.update(conf=conf, tri=tri, bary=bary)
     return out, tuple(changed)
-
-
-def _ancestors(parents, q):
-    a = []
-    while parents[q] >= 0:
-        q = parents[q]
-        a.append(q)
-    return a
 
 
 _TEMPLATE_GEODESICS_VERSION = "2"
@@ -1431,22 +1420,20 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # ---- 6. the choice made, its registration converged with little damping, last pairing target points
         # with the template only
         chosen = fin["reg"]
-        if _GT_HANDS is not None:  # EXPERIMENT: hand chains set to the true world rotations before the last steps
-            _Rw = fin["Rw"].copy()
-            _gtR, _chain = _GT_HANDS
-            _Rw[_chain] = _gtR[_chain]
-            fin = dict(fin, Rw=_Rw)
         # (nothing runs beside it: each step on both cores)
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False, threads=_WORKERS)
     if refine and hand_search:
         # ---- 7. each hand turned a few ways about its wrist, refitted alone, kept turned where it explains the
         # target near it better
-        sides = ("hand_l", "hand_r")
+        sides, turned = ("hand_l", "hand_r"), False
         for _ in range(_HAND_ROUNDS):  # a hand left as it was would be left so again: searched no more
             fin, sides = _refit_hands(fin, P, nrm, skel, template.weights, explained, info, seed, sides)
+            turned = turned or bool(sides)
             if not sides:
                 break
+        if turned and not subset:  # the turned registration's embedding (below for a large target)
+            fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if subset:  # the choice's embedding of every target point
         fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
