@@ -30,11 +30,13 @@ from __future__ import annotations
 import itertools
 import os
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from ._parallel import fork_map
 from .fitting import LBSRegistration
 from .template import Template
 
@@ -532,6 +534,11 @@ _HAND_POINTS = 1500
 _HAND_STEPS = ((0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True))
 
 
+def _call(f):
+    """``f()``: a list of different calls for :func:`fork_map`."""
+    return f()
+
+
 def _hand_turns(axis: np.ndarray) -> list:
     """The turns a hand is tried in (see _HAND_ROUNDS), about its wrist; ``axis``: the forearm's direction."""
     from .skeleton import axis_angle_to_matrix
@@ -543,16 +550,15 @@ def _hand_turns(axis: np.ndarray) -> list:
     return [axis_angle_to_matrix(w * t) for w in (a, u, v) for t in (_HAND_TURN, -_HAND_TURN)]
 
 
-def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand_l", "hand_r")):
-    """---- 7. one round of the hands' search (see _HAND_ROUNDS) on the finished registration ``fin``, for the
-    hands ``sides``; returns the registration (its embedding not yet redone) and the hands it turned."""
-    from concurrent.futures import ThreadPoolExecutor
-
+def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed, sides=("hand_l", "hand_r")):
+    """---- 7. one round of the hands' search (see _HAND_ROUNDS) on the finished registration ``fin`` (its
+    registration ``base``), for the hands ``sides``; returns the registration (its embedding not yet redone) and
+    the hands it turned."""
     from .posing import bone_parts
 
     parts = bone_parts(skel)
     out = dict(fin)
-    nv = out["reg"].ns
+    nv = base.ns
     W = sp.csr_matrix(weights)
     B = skel.n_bones
     changed = []
@@ -577,7 +583,7 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand
         forearm = out["joints"][hb] - out["joints"][skel.parents[hb]]
 
         def fit(R):
-            r = out["reg"].copy()
+            r = base.copy()
             r.T, r.Tn = P[sel], nrm[sel]
             r.tree_T = cKDTree(r.T)
             r.tsel = tv
@@ -586,7 +592,7 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand
                 R2, t2, _ = r.step(R2, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
                                    lam_trans=1e6)
             p2 = r.posed(R2, t2)[0][:nv]
-            return float(explained(p2, local)[0].mean()), R2, t2, r
+            return float(explained(p2, local)[0].mean()), R2, t2
 
         q0 = float(explained(posed, local)[0].mean())
         starts = [out["Rw"]]
@@ -594,15 +600,14 @@ def _refit_hands(fin, P, nrm, skel, weights, explained, info, seed, sides=("hand
             R = out["Rw"].copy()
             R[chain] = Q @ R[chain]
             starts.append(R)
-        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-            cands = list(pool.map(fit, starts))
+        cands = fork_map(fit, starts, _WORKERS)
         qs = [c_[0] for c_ in cands]
         info.setdefault(f"{side}_search", []).append([round(q0, 4)] + [round(q, 4) for q in qs])
         j = int(np.argmax(qs))
         if qs[j] > max(q0, qs[0]) + _HAND_MARGIN:
-            q, R2, t2, r = cands[j]
-            posed_all, _, G = r.posed(R2, t2)
-            out.update(Rw=R2, trans=t2, posed=posed_all[:nv], joints=r.scale * G[:, :3, 3])
+            q, R2, t2 = cands[j]
+            posed_all, _, G = base.posed(R2, t2)
+            out.update(Rw=R2, trans=t2, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
             changed.append(side)
     return out, tuple(changed)
 
@@ -1154,11 +1159,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=float(np.median(dist)),
                     roles=roles, dist=dist, dropped=dropped, kept=kept)
 
-    # the labellings are independent: two at a time on two cores (numpy and the KD-trees release the GIL)
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-        fits = list(pool.map(pair_fit, enumerate(hyps)))
+    # the labellings are independent: shared out between this process and a forked one (two cores)
+    fits = fork_map(pair_fit, list(enumerate(hyps)), _WORKERS)
     cands, seen = [], set()
     for f in fits:
         h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
@@ -1193,8 +1195,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too)
         return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy
 
-    with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-        scores = list(pool.map(screen_one, cands))
+    scores = fork_map(screen_one, cands, _WORKERS)
     for c, (energy, sc) in zip(cands, scores):
         c["energy"], c["screen"] = energy, sc
         info[f"hypothesis_{c['h']}_screen"] = c["screen"]
@@ -1218,18 +1219,21 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                   anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
         return Rw, trans
 
-    # the best few at once, each on its own copy of the registration (two cores)
-    regs = [reg] + [reg.copy() for _ in cands[1:n_full]]
-    with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-        fulls = list(pool.map(full_fit, cands[:n_full], regs))
-    for j, (c, r, (Rw, trans)) in enumerate(zip(cands, regs, fulls)):
-        res = r.residual(Rw, trans)
+    def full_result(c):
+        """:func:`full_fit` of ``c`` on its own copy of ``reg``: (Rw, trans, residual, shape, scale)."""
+        r = reg.copy()
+        Rw, trans = full_fit(c, r)
+        return Rw, trans, r.residual(Rw, trans), r.c.copy(), r.scale
+
+    # the best few at once (two cores)
+    fulls = fork_map(full_result, cands[:n_full], _WORKERS, fork=False)
+    for j, (c, (Rw, trans, res, shape_j, scale_j)) in enumerate(zip(cands, fulls)):
         info[f"hypothesis_{c['h']}_residual"] = res
         # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
         # freedom a body facing backwards can be bent and reshaped onto a surface, the quick fit tells it better
         res += _ENERGY_WEIGHT * _pose_energy(skel, Rw) + c["screen"]
         if best is None or res < best[0]:
-            best = (res, c, Rw, trans, r.c.copy(), r.scale)
+            best = (res, c, Rw, trans, shape_j, scale_j)
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best
@@ -1253,8 +1257,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                       anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
             return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
 
-        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-            fits = list(pool.map(facing_fit, [c] + rel))
+        fits = fork_map(facing_fit, [c] + rel, _WORKERS, fork=False)
         info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
         k = int(np.argmin(fits[1:])) + 1
         if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
@@ -1303,7 +1306,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         posed = posed_all[:nv]
         conf, tri, bary = explained(posed, compare)
         return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
-                    conf=conf, rest=r.rest_vertices().copy(), scale=r.scale, reg=r)
+                    conf=conf, rest=r.rest_vertices().copy(), scale=r.scale, state=r.state())
 
     # ---- 5. a second look at the arms: the chosen labelling and its facing relatives each with the hand they
     # dropped kept (a raised or bent arm, not a hand at the thigh); each look gets the full registration while the
@@ -1319,17 +1322,18 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
     def look(x, q_ref=None):
         """Labelling ``x`` registered in full on a copy of ``reg``, with how well it explains the look sample; and
-        refined at once (:func:`finish`) if it explains it better than ``q_ref`` (it may be the one chosen: on the
-        same thread, while the other looks run)."""
+        refined at once (:func:`finish`) if it explains it better than ``q_ref`` (it may be the one chosen: in the
+        same process, while the other looks run). Returns (registration state, Rw, trans, q, refined or None)."""
         r2 = reg.copy()
         R2, t2 = full_fit(x, r2)
         q = float(explained(r2.posed(R2, t2)[0][:nv], look_idx)[0].mean())
         f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale) if q_ref is not None and q > q_ref else None
-        return r2, R2, t2, q, f2
+        return r2.state(), R2, t2, q, f2
 
     def refined(x):
         """Labelling ``x`` registered in full and refined (:func:`finish`)."""
-        r2, R2, t2, _, _ = look(x)
+        r2 = reg.copy()
+        R2, t2 = full_fit(x, r2)
         return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
     def better_look(q_ref, xs, looked, c, fin, key):
@@ -1339,8 +1343,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
         if qs[j] > q_ref:
-            r2, R2, t2, _, f2 = looked[j]
+            st, R2, t2, _, f2 = looked[j]
             if f2 is None:
+                r2 = reg.with_state(st)
                 f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean():
@@ -1352,10 +1357,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r1.c[:] = shape_c
         r1.scale = scale
         q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
-        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-            fut = pool.submit(finish, reg, Rw, trans, shape_c, scale)
-            looked = list(pool.map(look, looks, [q0] * len(looks)))
-            fin = fut.result()
+        done = fork_map(_call, [partial(finish, reg, Rw, trans, shape_c, scale)]
+                        + [partial(look, x, q0) for x in looks], _WORKERS, fork=False)
+        fin, looked = done[0], done[1:]
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     else:
         fin = finish(reg, Rw, trans, shape_c, scale)
@@ -1374,8 +1378,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 seen_h.add(x["h"])
         alts = alts[:_SECOND_OPINIONS]
         if alts and conf0 < _FULL_OPINION_BELOW:
-            with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-                others = list(pool.map(refined, alts))
+            others = fork_map(refined, alts, _WORKERS, fork=False)
             scores = [float(f["conf"].mean()) for f in [fin] + others]
             info["second_opinion"] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
             j = int(np.argmax(scores))
@@ -1385,8 +1388,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             # (not refined on their threads as they finish, as the hand looks are: three alternatives on two
             # threads, often all better than the doubtful choice, would be refined all three where one is kept)
             q_ref = float(explained(fin["posed"], look_idx)[0].mean())
-            with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-                looked = list(pool.map(look, alts))
+            looked = fork_map(look, alts, _WORKERS, fork=False)
             c, fin = better_look(q_ref, alts, looked, c, fin, "second_opinion")
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
@@ -1395,8 +1397,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # the best explained target wins
         starts = [dict(h=200 + i, perm=c["perm"], ids=np.zeros(0, np.int64), tgt=np.zeros((0, 3)), Rw=Rw0,
                        trans=t0_, scale=s0) for i, (Rw0, t0_, s0) in enumerate(_axis_starts(V, P, skel))]
-        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-            scr = [x[1] for x in pool.map(screen_one, starts)]
+        scr = [x[1] for x in fork_map(screen_one, starts, _WORKERS)]
         x = starts[int(np.argmin(scr))]
         r3 = reg.copy()
         R3, t3 = full_fit(x, r3)
@@ -1406,10 +1407,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         perm = np.asarray(linear_sum_assignment(D)[1], np.int64)
         y = pair_fit((300, perm))
         info["relabelled_tips"] = perm.tolist()
-        with ThreadPoolExecutor(max_workers=_WORKERS) as pool:
-            fut = pool.submit(finish, r3, R3, t3, r3.c.copy(), r3.scale)
-            fy = refined(y)
-            fx = fut.result()
+        fx, fy = fork_map(_call, [partial(finish, r3, R3, t3, r3.c.copy(), r3.scale), partial(refined, y)],
+                          _WORKERS, fork=False)
         scores = [float(f["conf"].mean()) for f in (fin, fx, fy)]
         info["relabelled"] = [round(v, 4) for v in scores]
         j = int(np.argmax(scores))
@@ -1419,7 +1418,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     if refine and _POST:
         # ---- 6. the choice made, its registration converged with little damping, last pairing target points
         # with the template only
-        chosen = fin["reg"]
+        chosen = reg.with_state(fin["state"])
         # (nothing runs beside it: each step on both cores)
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False, threads=_WORKERS)
@@ -1428,7 +1427,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # target near it better
         sides, turned = ("hand_l", "hand_r"), False
         for _ in range(_HAND_ROUNDS):  # a hand left as it was would be left so again: searched no more
-            fin, sides = _refit_hands(fin, P, nrm, skel, template.weights, explained, info, seed, sides)
+            fin, sides = _refit_hands(fin, reg.with_state(fin["state"]), P, nrm, skel, template.weights, explained,
+                                      info, seed, sides)
             turned = turned or bool(sides)
             if not sides:
                 break

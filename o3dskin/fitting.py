@@ -257,6 +257,7 @@ class LBSRegistration:
 
     def _sample(self, max_points: int, seed: int) -> None:
         """The target points (and template vertices) the closest-point pairs are drawn from."""
+        self.sample_key = (int(max_points), int(seed))
         rng = np.random.default_rng(seed)
         T = self.target_all
         sel = rng.choice(len(T), min(max_points, len(T)), replace=False) if len(T) > max_points else np.arange(len(T))
@@ -273,6 +274,20 @@ class LBSRegistration:
         other = copy.copy(self)
         other.c = None if self.c is None else self.c.copy()
         other.b = None if self.b is None else self.b.copy()
+        return other
+
+    def state(self) -> dict:
+        """What a fit changes (shape coefficients, body-shape coefficients, scale) and which sample it drew its
+        pairs from: small, picklable; :meth:`with_state` rebuilds the registration from it."""
+        return dict(c=None if self.c is None else self.c.copy(), b=None if self.b is None else self.b.copy(),
+                    scale=float(self.scale), sample=self.sample_key)
+
+    def with_state(self, state: dict) -> "LBSRegistration":
+        """A :meth:`copy` (or :meth:`resampled`, when the sample differs) set to ``state`` (see :meth:`state`)."""
+        other = self.copy() if tuple(state["sample"]) == self.sample_key else self.resampled(*state["sample"])
+        other.c = None if state["c"] is None else np.array(state["c"], float)
+        other.b = None if state["b"] is None else np.array(state["b"], float)
+        other.scale = float(state["scale"])
         return other
 
     def resampled(self, max_points: int, seed: int) -> "LBSRegistration":

@@ -222,3 +222,19 @@ def test_two_thread_step_is_the_one_thread_step(monkeypatch):
     assert abs(s2 - s1) < 1e-9
     if b1 is not None:
         np.testing.assert_allclose(b2, b1, atol=1e-9)
+
+
+def test_a_registration_rebuilt_from_its_state_poses_the_same():
+    """state() / with_state(): what a forked process sends back instead of the registration itself."""
+    tpl, reg, Rw, rng = _setup(True)
+    r = reg.resampled(500, 3)
+    r.c[:] = rng.normal(scale=0.5, size=r.c.shape)
+    r.scale = 1.1
+    st = r.state()
+    assert st["sample"] == (500, 3)
+    back = reg.with_state(st)
+    assert np.array_equal(back.T, r.T) and np.array_equal(back.tsel, r.tsel)  # the same sample, drawn again
+    trans = np.array([0.0, 0.1, 0.0])
+    assert np.array_equal(back.posed(Rw, trans)[0], r.posed(Rw, trans)[0])
+    same = r.with_state(st)  # its own sample: a copy
+    assert same.T is r.T and np.array_equal(same.c, r.c) and same.c is not r.c

@@ -1,0 +1,98 @@
+"""Work shared between this process and a forked one (o3dskin._parallel)."""
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from o3dskin import _parallel
+from o3dskin._parallel import fork_allowed, fork_map
+
+needs_fork = pytest.mark.skipif(not fork_allowed(), reason="fork_map forks on Linux only")
+
+
+def _square_with_pid(x):
+    return x * x, os.getpid()
+
+
+@needs_fork
+def test_fork_map_shares_the_items_between_two_processes_and_keeps_their_order():
+    items = list(range(40))
+    out = fork_map(lambda x: (time.sleep(0.01), np.full(1000, x) ** 2, os.getpid(), _parallel._IN_CHILD)[1:], items)
+    assert [int(a[0]) for a, _, _ in out] == [x * x for x in items]
+    pids = {p for _, p, _ in out}
+    assert os.getpid() in pids and len(pids) == 2  # both processes took some (items come as they are asked for)
+    assert any(child for _, _, child in out) and not _parallel._IN_CHILD
+
+
+@needs_fork
+def test_closures_see_the_parents_state_and_side_effects_stay_in_the_child():
+    big = np.arange(1_000_000.0)  # inherited, never pickled
+    seen = []
+
+    def fn(i):
+        time.sleep(0.02)  # (slow enough for the child to take some)
+        seen.append(i)
+        return float(big[i * 1000])
+
+    out = fork_map(fn, range(10))
+    assert out == [float(i * 1000) for i in range(10)]
+    assert 0 < len(seen) < 10  # the child's appends are its own
+
+
+@needs_fork
+def test_an_exception_in_either_process_is_raised_in_the_caller():
+    def fn(x):
+        if x == 3:
+            raise ValueError(f"bad item {x}")
+        return x
+
+    for _ in range(3):  # item 3 may fall to either process
+        with pytest.raises(ValueError, match="bad item 3"):
+            fork_map(fn, range(8))
+
+    def unpicklable(x):
+        time.sleep(0.02)
+        if _parallel._IN_CHILD:
+            raise RuntimeError(lambda: x)  # a lambda cannot be pickled: it comes back as text
+        return x
+
+    with pytest.raises(RuntimeError, match="RuntimeError"):
+        fork_map(unpicklable, range(8))
+
+
+@needs_fork
+def test_items_a_dead_child_took_are_done_by_the_caller():
+    def fn(x):
+        time.sleep(0.02)
+        if _parallel._IN_CHILD:
+            os._exit(3)  # the child dies on its first item
+        return -x
+
+    assert fork_map(fn, range(6)) == [-x for x in range(6)]
+
+
+def test_threads_instead_when_a_fork_is_not_safe(monkeypatch):
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    assert not fork_allowed()
+    out = fork_map(_square_with_pid, range(5))
+    assert [a for a, _ in out] == [0, 1, 4, 9, 16] and {p for _, p in out} == {os.getpid()}
+    monkeypatch.delenv("O3DSKIN_FORK")
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, name="user-thread")
+    other.start()
+    try:  # another thread of the user's (it may hold a lock a forked child would wait on forever)
+        assert not fork_allowed()
+        assert [a for a, _ in fork_map(_square_with_pid, range(5))] == [0, 1, 4, 9, 16]
+    finally:
+        stop.set()
+        other.join()
+
+
+@needs_fork
+def test_no_fork_from_a_child_and_one_item_runs_here():
+    out = fork_map(lambda x: (time.sleep(0.02), fork_allowed(), _parallel._IN_CHILD)[1:], range(6))
+    assert all(allowed == (not child) for allowed, child in out) and any(child for _, child in out)
+    assert fork_map(_square_with_pid, [7]) == [(49, os.getpid())]
+    assert fork_map(_square_with_pid, []) == []
