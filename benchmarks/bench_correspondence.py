@@ -123,8 +123,11 @@ def million(tpl, seed: int) -> None:
     t2 = time.perf_counter()
     e = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    # the forked helper's peak (the pages it shares with this process counted in both: an upper bound)
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2 ** 20
     print(f"1M-point cloud ({sh.n_points} points after cleaning): clean {t1 - t0:.1f} s, correspond {t2 - t1:.1f} s, "
-          f"total {t2 - t0:.1f} s, mean error {e.mean() * 100:.2f} cm, peak memory {peak:.1f} GiB")
+          f"total {t2 - t0:.1f} s, mean error {e.mean() * 100:.2f} cm, peak memory {peak:.1f} GiB "
+          f"(+ at most {child:.1f} GiB in the forked helper)")
 
 
 if __name__ == "__main__":
