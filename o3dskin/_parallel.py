@@ -32,6 +32,11 @@ def fork_allowed() -> bool:
     return all(t is me or t.name.startswith(_POOL_PREFIX) for t in threading.enumerate())
 
 
+def call(f: Callable):
+    """``f()``: for :func:`fork_map` over a list of different calls (``fork_map(call, [f, g])``)."""
+    return f()
+
+
 def _read_all(fd: int) -> bytes:
     chunks = []
     while True:

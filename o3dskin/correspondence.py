@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from ._parallel import call as _call
 from ._parallel import fork_map
 from .fitting import LBSRegistration
 from .template import Template
@@ -532,11 +533,6 @@ _HAND_RADIUS = 0.8
 _HAND_MARGIN = 0.01
 _HAND_POINTS = 1500
 _HAND_STEPS = ((0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True))
-
-
-def _call(f):
-    """``f()``: a list of different calls for :func:`fork_map`."""
-    return f()
 
 
 def _hand_turns(axis: np.ndarray) -> list:

@@ -35,6 +35,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from ._parallel import call as _call
+from ._parallel import fork_map
+
 __all__ = [
     "GeometryError", "GeometryFileNotFoundError", "Shape", "load_geometry", "as_shape", "clean",
     "units_hint", "farthest_point_sample", "vertex_normals", "face_normals", "vertex_areas",
@@ -548,13 +551,17 @@ def _knn(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tuple[np.nd
     return d[:, 1:], i[:, 1:]
 
 
-def estimate_point_normals(points: np.ndarray, neighbours: np.ndarray, chunk: int = 65536) -> np.ndarray:
+def estimate_point_normals(points: np.ndarray, neighbours: np.ndarray, chunk: int = 65536,
+                           rows: np.ndarray | None = None) -> np.ndarray:
     """Unoriented PCA normals (n, 3): smallest-variance direction of each point's neighbourhood
-    (``neighbours`` (n, k) indices; the point itself is included)."""
-    n = len(points)
+    (``neighbours`` (n, k) indices; the point itself is included). ``rows``: only those points' normals (the
+    same values as those rows of the whole)."""
+    idx = np.arange(len(points)) if rows is None else np.asarray(rows, np.int64)
+    n = len(idx)
     out = np.empty((n, 3))
     for s in range(0, n, chunk):  # chunks bound the (chunk, k, 3) temporary
-        rel = points[neighbours[s:s + chunk]] - points[s:s + chunk, None, :]  # offsets, the point's own is 0
+        r = idx[s:s + chunk]
+        rel = points[neighbours[r]] - points[r, None, :]  # offsets, the point's own is 0
         m = rel.shape[1] + 1
         mu = rel.sum(1) / m
         x, y, z = rel[..., 0], rel[..., 1], rel[..., 2]
@@ -841,22 +848,28 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             report["normals"] = (f"estimated on a voxel sample of {len(R)} points (PCA of {neighbours.shape[1] + 1} "
                                  f"nearest), each point its nearest sample point's")
             return nr[_query_coherent(cKDTree(R), points, 1)[1]]
-        normals = estimate_point_normals(points, neighbours)
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
         # consistent orientation (Hoppe's MST, Open3D), on a voxel-grid subsample for large clouds
         sub = np.arange(n) if n <= orient_max else _voxel_representatives(points, orient_max)
-        spc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sub]))
-        spc.normals = o3d.utility.Vector3dVector(normals[sub])
-        with _quiet_o3d():
-            spc.orient_normals_consistent_tangent_plane(int(min(15, len(sub) - 1)))
-        sn = np.asarray(spc.normals).copy()
+
+        def oriented(normals_sub):
+            spc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sub]))
+            spc.normals = o3d.utility.Vector3dVector(normals_sub)
+            with _quiet_o3d():
+                spc.orient_normals_consistent_tangent_plane(int(min(15, len(sub) - 1)))
+            return np.asarray(spc.normals).copy()
+
         if len(sub) == n:
-            normals = sn
+            normals = oriented(estimate_point_normals(points, neighbours))
         else:
+            # the subsample's orientation (Open3D's, single-threaded, holding the GIL) in a forked process
+            # while this one estimates every point's normal and finds each point's 4 nearest sample points
+            Q = points[sub]
+            sn, (normals, nb) = fork_map(_call, [
+                lambda: oriented(estimate_point_normals(points, neighbours, rows=sub)),
+                lambda: (estimate_point_normals(points, neighbours), _query_coherent(cKDTree(Q), points, 4)[1])])
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
             # avoids copying the orientation from the opposite side of thin parts
-            Q = points[sub]
-            _, nb = _query_coherent(cKDTree(Q), points, 4)
             off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], sn[nb]))
             best = nb[np.arange(n), np.argmin(off, axis=1)]
             sg = np.sign(np.einsum("ij,ij->i", normals, sn[best]))

@@ -450,3 +450,23 @@ def test_load_a_rigged_glb_target():
     sh = load_geometry(Path(__file__).parent / "data" / "CesiumMan.glb")
     assert sh.is_mesh and sh.n_points > 1000 and len(sh.faces) > 1000
     assert np.all(np.isfinite(sh.points))
+
+
+def test_cloud_normals_the_same_with_the_orientation_forked_or_not(monkeypatch):
+    """Above 12k points the subsample's orientation runs in a forked process while this one estimates every
+    point's normal: the same normals, bit for bit, as when all runs here; ``rows=`` gives those rows' normals."""
+    from o3dskin.geometry import _knn, estimate_point_normals
+
+    rng = np.random.default_rng(8)
+    true_n = sphere_cloud(20_000, seed=8)
+    p = 0.3 * true_n * (1.0 + 0.3 * true_n[:, :1]) + rng.normal(0.0, 0.001, true_n.shape)  # an egg
+    forked = clean(p)
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    here = clean(p)
+    assert np.array_equal(forked.normals, here.normals) and np.array_equal(forked.points, here.points)
+    assert np.mean(np.einsum("ij,ij->i", forked.normals, true_n[forked.index_map]) > 0) > 0.99  # oriented, outward
+    nb = _knn(forked.points, 16)[1]
+    nb = np.hstack([np.arange(len(nb))[:, None], nb])
+    rows = rng.choice(len(nb), 500, replace=False)
+    assert np.array_equal(estimate_point_normals(forked.points, nb, rows=rows),
+                          estimate_point_normals(forked.points, nb)[rows])
