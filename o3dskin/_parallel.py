@@ -148,3 +148,78 @@ def _portable(e: BaseException) -> BaseException:
         return e
     except Exception:  # noqa: BLE001
         return RuntimeError("".join(traceback.format_exception(type(e), e, e.__traceback__)))
+
+
+class Forked:
+    """``fn()`` started in a forked process (:func:`fork_call`): :meth:`result` waits for it, :meth:`cancel`
+    stops it (work that turned out not to be needed costs nothing more)."""
+
+    def __init__(self, fn: Callable):
+        self._fn, self._pid, self._fd, self._done = fn, None, None, False
+        if fork_allowed():
+            r, w = os.pipe()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+            if pid == 0:
+                global _IN_CHILD
+                _IN_CHILD = True
+                code = 0
+                try:
+                    os.close(r)
+                    try:
+                        out = (True, fn())
+                    except BaseException as e:  # noqa: BLE001 - re-raised in the parent
+                        out = (False, _portable(e))
+                    _write_all(w, pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL))
+                except BaseException:  # noqa: BLE001
+                    code = 1
+                finally:
+                    os._exit(code)
+            os.close(w)
+            self._pid, self._fd = pid, r
+
+    def result(self):
+        """``fn()``'s value (computed here if no process could be forked, or the child died)."""
+        if self._pid is None or self._done:  # (no child, or it was cancelled)
+            return self._fn()
+        try:
+            data = _read_all(self._fd)
+        finally:
+            self._close()
+        if not data:
+            return self._fn()
+        ok, value = pickle.loads(data)
+        if not ok:
+            raise value
+        return value
+
+    def cancel(self) -> None:
+        """Stop the child if it still runs (no-op without one)."""
+        if self._pid is not None and not self._done:
+            try:
+                os.kill(self._pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self._close()
+
+    def _close(self) -> None:
+        if self._done:
+            return
+        self._done = True
+        os.close(self._fd)
+        try:
+            os.waitpid(self._pid, 0)
+        except ChildProcessError:
+            pass
+
+    def __del__(self):  # never leave a child behind
+        try:
+            self.cancel()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def fork_call(fn: Callable) -> Forked:
+    """Start ``fn()`` in a forked process (see :func:`fork_map` for when a fork is made) and return at once."""
+    return Forked(fn)

@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ._parallel import call as _call
-from ._parallel import fork_map
+from ._parallel import fork_call, fork_map
 from .fitting import LBSRegistration
 from .template import Template
 
@@ -1348,6 +1348,17 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 return xs[j], f2
         return c, fin
 
+    def alternatives(c):
+        """The second opinions of labelling ``c``: the runner-up and the facing test's relatives (the next
+        screened labellings where those are fewer)."""
+        alts, seen_h = [], {c["h"]}
+        for x in cands[:n_full] + list(rel) + cands[n_full:]:
+            if x["h"] not in seen_h:
+                alts.append(x)
+                seen_h.add(x["h"])
+        return alts[:_SECOND_OPINIONS]
+
+    spec = None  # (labelling, its registration in a forked process)
     if looks:
         r1 = reg.copy()
         r1.c[:] = shape_c
@@ -1358,8 +1369,18 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fin, looked = done[0], done[1:]
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     else:
+        # the first second opinion's registration starts at once in a forked process, on the core the
+        # refinement leaves idle; it is stopped if the map is not doubtful
+        first = alternatives(c)[:1] if _WORKERS > 1 else []
+        spec = (first[0], fork_call(partial(look, first[0]))) if first else None
         fin = finish(reg, Rw, trans, shape_c, scale)
     conf0 = float(fin["conf"].mean())
+    alts = alternatives(c) if conf0 < _SECOND_OPINION_BELOW else []
+    pre: dict = {}  # second opinions already registered (by their rank among the alternatives)
+    if spec is not None:
+        if alts and alts[0] is spec[0]:
+            pre[0] = spec[1].result()
+        spec[1].cancel()
     if conf0 < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
         # runner-up and the facing test's relatives (the next screened labellings where those are fewer: a walk
@@ -1367,14 +1388,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # get the same full registration and refinement; the best explained target wins. A doubtful map (not a
         # bad one): they are registered, and the one that explains the target better than the choice, if any, is
         # refined and compared
-        alts, seen_h = [], {c["h"]}
-        for x in cands[:n_full] + list(rel) + cands[n_full:]:
-            if x["h"] not in seen_h:
-                alts.append(x)
-                seen_h.add(x["h"])
-        alts = alts[:_SECOND_OPINIONS]
+
+        def refined_look(lk):
+            """:func:`refined` of a labelling :func:`look` registered already."""
+            r2 = reg.with_state(lk[0])
+            return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
+
         if alts and conf0 < _FULL_OPINION_BELOW:
-            others = fork_map(refined, alts, _WORKERS, fork=False)
+            others = fork_map(_call, [partial(refined_look, pre[j]) if j in pre else partial(refined, x)
+                                      for j, x in enumerate(alts)], _WORKERS, fork=False)
             scores = [float(f["conf"].mean()) for f in [fin] + others]
             info["second_opinion"] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
             j = int(np.argmax(scores))
@@ -1384,7 +1406,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             # (not refined on their threads as they finish, as the hand looks are: three alternatives on two
             # threads, often all better than the doubtful choice, would be refined all three where one is kept)
             q_ref = float(explained(fin["posed"], look_idx)[0].mean())
-            looked = fork_map(look, alts, _WORKERS, fork=False)
+            rest = iter(fork_map(look, [x for j, x in enumerate(alts) if j not in pre], _WORKERS, fork=False))
+            looked = [pre[j] if j in pre else next(rest) for j in range(len(alts))]
             c, fin = better_look(q_ref, alts, looked, c, fin, "second_opinion")
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the

@@ -540,3 +540,19 @@ def test_hand_search_turns_a_misplaced_hand_back(tpl):
     # measured: hand joints 69 -> 29 mm, map 1.10 -> 0.59 cm
     assert out[True][0] < 0.6 * out[False][0], f"hand joints {out[False][0] * 1000:.0f} -> {out[True][0] * 1000:.0f} mm"
     assert out[True][1] < out[False][1] + 0.002
+
+
+@pytest.mark.slow
+def test_a_doubtful_map_gets_the_same_second_opinions_forked_or_not(tpl, monkeypatch):
+    """The first second opinion is registered in a forked process while the choice is refined (and stopped when
+    the map is not doubtful); the map, the opinions compared and the choice are those of the same work done in
+    this process alone."""
+    c = Generator(7).case(11, kind="cloud", style="walk")
+    sh = clean(as_shape(c.points, None))
+    forked = correspond(tpl, sh, seed=11)
+    assert "second_opinion" in forked.info  # a doubtful first map
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    here = correspond(tpl, sh, seed=11)
+    assert forked.info["second_opinion"] == here.info["second_opinion"]
+    assert np.array_equal(forked.template_points, here.template_points)
+    assert np.mean(np.linalg.norm(forked.template_points - c.template_points[sh.index_map], axis=1)) < 0.01

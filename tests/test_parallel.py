@@ -96,3 +96,40 @@ def test_no_fork_from_a_child_and_one_item_runs_here():
     assert all(allowed == (not child) for allowed, child in out) and any(child for _, child in out)
     assert fork_map(_square_with_pid, [7]) == [(49, os.getpid())]
     assert fork_map(_square_with_pid, []) == []
+
+
+@needs_fork
+def test_fork_call_runs_beside_and_can_be_stopped():
+    from o3dskin._parallel import fork_call
+
+    big = np.arange(10.0)
+    job = fork_call(lambda: (os.getpid(), big.sum()))
+    pid, total = job.result()
+    assert pid != os.getpid() and total == 45.0
+    slow = fork_call(lambda: time.sleep(30) if _parallel._IN_CHILD else "here")
+    t = time.perf_counter()
+    slow.cancel()  # killed, not waited for
+    assert time.perf_counter() - t < 5.0
+    assert slow.result() == "here"  # asked for after all: computed in this process
+
+
+def test_fork_call_without_a_fork_computes_on_result(monkeypatch):
+    from o3dskin._parallel import fork_call
+
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    calls = []
+    job = fork_call(lambda: calls.append(1) or 7)
+    assert calls == []  # nothing ran yet
+    assert job.result() == 7 and calls == [1]
+    job.cancel()
+
+
+@needs_fork
+def test_fork_call_raises_the_childs_exception():
+    from o3dskin._parallel import fork_call
+
+    def bad():
+        raise KeyError("missing bone")
+
+    with pytest.raises(KeyError, match="missing bone"):
+        fork_call(bad).result()
