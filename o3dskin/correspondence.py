@@ -510,6 +510,7 @@ _FACING_MARGIN = 0.05
 _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
 _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
 _SECOND_OPINIONS = 3
+_OPINION_ROUNDS = 2  # rounds of second opinions while the map stays doubtful
 _RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
@@ -1348,10 +1349,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 return xs[j], f2
         return c, fin
 
-    def alternatives(c):
+    def alternatives(c, tried=()):
         """The second opinions of labelling ``c``: the runner-up and the facing test's relatives (the next
-        screened labellings where those are fewer)."""
-        alts, seen_h = [], {c["h"]}
+        screened labellings where those are fewer), none of ``tried`` (labelling numbers)."""
+        alts, seen_h = [], {c["h"], *tried}
         for x in cands[:n_full] + list(rel) + cands[n_full:]:
             if x["h"] not in seen_h:
                 alts.append(x)
@@ -1381,24 +1382,21 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if alts and alts[0] is spec[0]:
             pre[0] = spec[1].result()
         spec[1].cancel()
-    if conf0 < _SECOND_OPINION_BELOW:
-        # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
-        # runner-up and the facing test's relatives (the next screened labellings where those are fewer: a walk
-        # frame with both feet dropped has no relatives, and both its best screened labellings faced backwards)
-        # get the same full registration and refinement; the best explained target wins. A doubtful map (not a
-        # bad one): they are registered, and the one that explains the target better than the choice, if any, is
-        # refined and compared
 
-        def refined_look(lk):
-            """:func:`refined` of a labelling :func:`look` registered already."""
-            r2 = reg.with_state(lk[0])
-            return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
+    def refined_look(lk):
+        """:func:`refined` of a labelling :func:`look` registered already."""
+        r2 = reg.with_state(lk[0])
+        return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
 
-        if alts and conf0 < _FULL_OPINION_BELOW:
+    def opinions(c, fin, alts, pre, key):
+        """The alternatives ``alts`` (``pre``: those registered already, by rank) against the choice (``c``,
+        ``fin``); returns the better explained."""
+        conf = float(fin["conf"].mean())
+        if alts and conf < _FULL_OPINION_BELOW:
             others = fork_map(_call, [partial(refined_look, pre[j]) if j in pre else partial(refined, x)
                                       for j, x in enumerate(alts)], _WORKERS, fork=False)
             scores = [float(f["conf"].mean()) for f in [fin] + others]
-            info["second_opinion"] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
+            info[key] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
             j = int(np.argmax(scores))
             if j > 0:
                 c, fin = alts[j - 1], others[j - 1]
@@ -1408,7 +1406,24 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             q_ref = float(explained(fin["posed"], look_idx)[0].mean())
             rest = iter(fork_map(look, [x for j, x in enumerate(alts) if j not in pre], _WORKERS, fork=False))
             looked = [pre[j] if j in pre else next(rest) for j in range(len(alts))]
-            c, fin = better_look(q_ref, alts, looked, c, fin, "second_opinion")
+            c, fin = better_look(q_ref, alts, looked, c, fin, key)
+        return c, fin
+
+    if conf0 < _SECOND_OPINION_BELOW:
+        # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
+        # runner-up and the facing test's relatives (the next screened labellings where those are fewer: a walk
+        # frame with both feet dropped has no relatives, and both its best screened labellings faced backwards)
+        # get the same full registration and refinement; the best explained target wins. A doubtful map (not a
+        # bad one): they are registered, and the one that explains the target better than the choice, if any, is
+        # refined and compared. Still doubtful after that: the next few labellings get the same
+        tried = {c["h"]}
+        for rnd in range(_OPINION_ROUNDS):
+            if rnd:
+                if float(fin["conf"].mean()) >= _SECOND_OPINION_BELOW:
+                    break
+                alts, pre = alternatives(c, tried), {}
+            tried |= {x["h"] for x in alts}
+            c, fin = opinions(c, fin, alts, pre, "second_opinion" + (f"_{rnd + 1}" if rnd else ""))
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
         # head): the template is registered from the principal axes alone — long axis either way, facing four

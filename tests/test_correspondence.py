@@ -556,3 +556,26 @@ def test_a_doubtful_map_gets_the_same_second_opinions_forked_or_not(tpl, monkeyp
     assert forked.info["second_opinion"] == here.info["second_opinion"]
     assert np.array_equal(forked.template_points, here.template_points)
     assert np.mean(np.linalg.norm(forked.template_points - c.template_points[sh.index_map], axis=1)) < 0.01
+
+
+@pytest.mark.slow
+def test_a_map_still_doubtful_after_three_opinions_gets_three_more(tpl):
+    """A walk cloud with exact normals (as a scanner may give them): the first map and its three second opinions
+    all explain the target poorly (mean confidence < 0.75, the map 8.7 cm off); the next three labellings hold
+    the right one."""
+    from dataclasses import replace
+
+    from o3dskin.synth import closest_on_mesh
+
+    c = Generator(7).case(11, kind="cloud", style="walk")
+    sh = clean(as_shape(c.points, None))
+    body = Generator(7).case(11, kind="same", style="walk")  # the same body and pose, as a mesh
+    V, F = body.points, body.faces
+    tri = closest_on_mesh(V, F, sh.points)[1]
+    fn = np.cross(V[F[tri, 1]] - V[F[tri, 0]], V[F[tri, 2]] - V[F[tri, 0]])
+    sign = np.where(np.einsum("ij,ij->i", sh.normals, fn) < 0, -1.0, 1.0)
+    exact = replace(sh, normals=sh.normals * sign[:, None])
+    cor = correspond(tpl, exact, seed=11)
+    assert "second_opinion_2" in cor.info
+    err = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1).mean()
+    assert err < 0.01, err  # measured 0.40 cm (8.65 cm after one round)
