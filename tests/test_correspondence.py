@@ -361,6 +361,7 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     assert "second_opinion" not in base.info
     monkeypatch.setattr(corr_mod, "_SECOND_OPINION_BELOW", 1.01)
     monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 1.01)
+    monkeypatch.setattr(corr_mod, "_OPINION_ROUNDS", 1)  # (forced doubtful, a second round would always follow)
     cor = correspond(tpl, sh, shared_topology=False)  # every alternative refined in full
     so = cor.info["second_opinion"]
     n_alt = (len(so) - 1) // 2
