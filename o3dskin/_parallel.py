@@ -81,33 +81,20 @@ def _forked(fn: Callable, items: list) -> list:
     tok_r, tok_w = os.pipe()
     _write_all(tok_w, b"".join(i.to_bytes(2, "little") for i in range(n)))
     os.close(tok_w)
-    res_r, res_w = os.pipe()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    pid = os.fork()
-    if pid == 0:  # the child: take items until none is left, send back what it did
-        global _IN_CHILD
-        _IN_CHILD = True
-        code = 0
-        try:
-            os.close(res_r)
-            done = []
-            while True:
-                b = os.read(tok_r, 2)
-                if len(b) < 2:
-                    break
-                i = int.from_bytes(b, "little")
-                try:
-                    done.append((i, True, fn(items[i])))
-                except BaseException as e:  # noqa: BLE001 - re-raised in the parent
-                    done.append((i, False, _portable(e)))
-                    break
-            _write_all(res_w, pickle.dumps(done, protocol=pickle.HIGHEST_PROTOCOL))
-        except BaseException:  # noqa: BLE001
-            code = 1
-        finally:
-            os._exit(code)
-    os.close(res_w)
+
+    def take_items():  # the child: take items until none is left, send back what it did
+        done = []
+        while True:
+            b = os.read(tok_r, 2)
+            if len(b) < 2:
+                return done
+            i = int.from_bytes(b, "little")
+            ok, value = _outcome(fn, items[i])
+            done.append((i, ok, value))
+            if not ok:
+                return done
+
+    pid, res_r = _fork(take_items)
     results: dict = {}
     reaped = False
     try:
@@ -141,6 +128,35 @@ def _forked(fn: Callable, items: list) -> list:
     return [results[i] for i in range(n)]
 
 
+def _fork(work: Callable) -> tuple:
+    """A forked child that sends back ``work()`` pickled through a pipe and exits: (its pid, the pipe's read end)."""
+    r, w = os.pipe()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        global _IN_CHILD
+        _IN_CHILD = True
+        code = 0
+        try:
+            os.close(r)
+            _write_all(w, pickle.dumps(work(), protocol=pickle.HIGHEST_PROTOCOL))
+        except BaseException:  # noqa: BLE001 - the parent sees no data and does the work itself
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    return pid, r
+
+
+def _outcome(fn: Callable, *args) -> tuple:
+    """(True, ``fn(*args)``) or (False, the exception it raised, as it can travel)."""
+    try:
+        return True, fn(*args)
+    except BaseException as e:  # noqa: BLE001 - re-raised in the parent
+        return False, _portable(e)
+
+
 def _portable(e: BaseException) -> BaseException:
     """``e`` if it survives pickling, else a RuntimeError carrying its traceback text."""
     try:
@@ -157,27 +173,7 @@ class Forked:
     def __init__(self, fn: Callable):
         self._fn, self._pid, self._fd, self._done = fn, None, None, False
         if fork_allowed():
-            r, w = os.pipe()
-            sys.stdout.flush()
-            sys.stderr.flush()
-            pid = os.fork()
-            if pid == 0:
-                global _IN_CHILD
-                _IN_CHILD = True
-                code = 0
-                try:
-                    os.close(r)
-                    try:
-                        out = (True, fn())
-                    except BaseException as e:  # noqa: BLE001 - re-raised in the parent
-                        out = (False, _portable(e))
-                    _write_all(w, pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL))
-                except BaseException:  # noqa: BLE001
-                    code = 1
-                finally:
-                    os._exit(code)
-            os.close(w)
-            self._pid, self._fd = pid, r
+            self._pid, self._fd = _fork(lambda: _outcome(fn))
 
     def result(self):
         """``fn()``'s value (computed here if no process could be forked, or the child died)."""
@@ -192,6 +188,7 @@ class Forked:
         ok, value = pickle.loads(data)
         if not ok:
             raise value
+        self._fn = lambda: value  # (asked again: the same value)
         return value
 
     def cancel(self) -> None:

@@ -106,6 +106,7 @@ def test_fork_call_runs_beside_and_can_be_stopped():
     job = fork_call(lambda: (os.getpid(), big.sum()))
     pid, total = job.result()
     assert pid != os.getpid() and total == 45.0
+    assert job.result() == (pid, total)  # asked again: the child's value, not computed anew
     slow = fork_call(lambda: time.sleep(30) if _parallel._IN_CHILD else "here")
     t = time.perf_counter()
     slow.cancel()  # killed, not waited for
