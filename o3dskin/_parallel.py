@@ -82,28 +82,25 @@ def _forked(fn: Callable, items: list) -> list:
     _write_all(tok_w, b"".join(i.to_bytes(2, "little") for i in range(n)))
     os.close(tok_w)
 
+    def next_item():
+        b = os.read(tok_r, 2)
+        return int.from_bytes(b, "little") if len(b) == 2 else None
+
     def take_items():  # the child: take items until none is left, send back what it did
         done = []
-        while True:
-            b = os.read(tok_r, 2)
-            if len(b) < 2:
-                return done
-            i = int.from_bytes(b, "little")
+        while (i := next_item()) is not None:
             ok, value = _outcome(fn, items[i])
             done.append((i, ok, value))
             if not ok:
-                return done
+                break
+        return done
 
     pid, res_r = _fork(take_items)
     results: dict = {}
     reaped = False
     try:
         try:
-            while True:
-                b = os.read(tok_r, 2)
-                if len(b) < 2:
-                    break
-                i = int.from_bytes(b, "little")
+            while (i := next_item()) is not None:
                 results[i] = fn(items[i])
         finally:
             os.close(tok_r)

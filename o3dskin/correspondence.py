@@ -1333,6 +1333,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         R2, t2 = full_fit(x, r2)
         return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
+    def refined_look(lk):
+        """:func:`refined` of a labelling :func:`look` registered already."""
+        r2 = reg.with_state(lk[0])
+        return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
+
     def better_look(q_ref, xs, looked, c, fin, key):
         """Among the labellings ``xs`` (registered: ``looked``), the one that explains the target sample better
         than ``q_ref``, refined; it replaces (``c``, ``fin``) if its mean confidence is higher."""
@@ -1340,10 +1345,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
         if qs[j] > q_ref:
-            st, R2, t2, _, f2 = looked[j]
-            if f2 is None:
-                r2 = reg.with_state(st)
-                f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale)
+            f2 = looked[j][4] if looked[j][4] is not None else refined_look(looked[j])
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean():
                 return xs[j], f2
@@ -1382,11 +1384,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if alts and alts[0] is spec[0]:
             pre[0] = spec[1].result()
         spec[1].cancel()
-
-    def refined_look(lk):
-        """:func:`refined` of a labelling :func:`look` registered already."""
-        r2 = reg.with_state(lk[0])
-        return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
 
     def opinions(c, fin, alts, pre, key):
         """The alternatives ``alts`` (``pre``: those registered already, by rank) against the choice (``c``,
@@ -1460,9 +1457,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # ---- 7. each hand turned a few ways about its wrist, refitted alone, kept turned where it explains the
         # target near it better
         sides, turned = ("hand_l", "hand_r"), False
+        base = reg.with_state(fin["state"])  # (the hands' refits change no shape or scale)
         for _ in range(_HAND_ROUNDS):  # a hand left as it was would be left so again: searched no more
-            fin, sides = _refit_hands(fin, reg.with_state(fin["state"]), P, nrm, skel, template.weights, explained,
-                                      info, seed, sides)
+            fin, sides = _refit_hands(fin, base, P, nrm, skel, template.weights, explained, info, seed, sides)
             turned = turned or bool(sides)
             if not sides:
                 break
