@@ -521,45 +521,74 @@ SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (templ
 
 
 # the hands' search (step 7): a registered hand can settle turned 30-50 degrees from the truth (its fingers 8-16 cm
-# off) although the target's hand is fully sampled and free: the refinement's pairs cannot turn it back. Each
-# hand is tried turned about its wrist (about the forearm axis and two axes across it, +-35 degrees; +-70 about
-# the forearm never won on the benchmark's clouds), each turn refitted with only the hand's bones free on the
-# target points near the wrist (within 0.8 x the hand's reach); a turn that explains those points better by
-# _HAND_MARGIN is kept; a hand that turned is searched once more (a 50-degree error can be undone in two turns; a
-# third round changed nothing). Starting the three worst clouds' hands from their true rotation instead gave the
-# whole target a higher confidence: the energy prefers the right hand, its basin is the problem
-_HAND_ROUNDS = 2
-_HAND_TURN = np.radians(35.0)
+# off) although the target's hand is fully sampled and free: the refinement's pairs cannot turn it back. Started
+# from their true rotation, the worst clouds' hands gave the whole target a higher confidence: the energy prefers
+# the right hand, its basin is the problem. So each hand, held rigid, is scored turned about its wrist over a grid
+# of rotations (every 20 degrees, up to 80 from where it is: 257 turns); the best few turns (_HAND_PROPOSALS, at
+# least _HAND_PROPOSAL_APART from it and from each other) and the hand as it is are refitted with only the hand's
+# bones free on the target points near the wrist (within _HAND_RADIUS x the hand's reach); a turn that explains
+# those points better by _HAND_MARGIN is kept. (The rigid score alone cannot choose: the right turn of a hand whose
+# fingers were fitted in the wrong one scores a little worse than no turn; it ranks first or second among the
+# turns. Fixed turns of +-35 degrees about three axes, the search until session 14, found fewer hands at a higher
+# cost, and a second round of either changed nothing.)
+_HAND_GRID_STEP, _HAND_GRID_RADIUS = np.radians(20.0), np.radians(80.0)
+_HAND_PROPOSALS = 2
+_HAND_PROPOSAL_APART = np.radians(25.0)
+_HAND_SCORE_POINTS = (150, 200)  # hand vertices, target points per turn's rigid score
 _HAND_RADIUS = 0.8
 _HAND_MARGIN = 0.01
 _HAND_POINTS = 1500
 _HAND_STEPS = ((0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True))
 
 
-def _hand_turns(axis: np.ndarray) -> list:
-    """The turns a hand is tried in (see _HAND_ROUNDS), about its wrist; ``axis``: the forearm's direction."""
+def _hand_grid() -> np.ndarray:
+    """(257, 3, 3) rotations on a cubic grid of rotation vectors within _HAND_GRID_RADIUS, nearest the identity
+    first."""
     from .skeleton import axis_angle_to_matrix
 
-    a = axis / np.linalg.norm(axis)
-    u = np.cross(a, [0.0, 1.0, 0.0] if abs(a[1]) < 0.9 else [1.0, 0.0, 0.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(a, u)
-    return [axis_angle_to_matrix(w * t) for w in (a, u, v) for t in (_HAND_TURN, -_HAND_TURN)]
+    g = np.arange(-_HAND_GRID_RADIUS, _HAND_GRID_RADIUS + 1e-9, _HAND_GRID_STEP)
+    G = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    G = G[np.linalg.norm(G, axis=1) <= _HAND_GRID_RADIUS + 1e-9]
+    return axis_angle_to_matrix(G[np.argsort(np.linalg.norm(G, axis=1), kind="stable")])
 
 
-def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed, sides=("hand_l", "hand_r")):
-    """---- 7. one round of the hands' search (see _HAND_ROUNDS) on the finished registration ``fin`` (its
-    registration ``base``), for the hands ``sides``; returns the registration (its embedding not yet redone) and
-    the hands it turned."""
+def _hand_proposals(hand: np.ndarray, around: np.ndarray, own: np.ndarray, cap: float, rng) -> list:
+    """Rigid turns of a registered hand about its wrist (every array relative to the wrist) that fit the target
+    near it best: ``hand`` the hand's posed template vertices, ``around`` every target point near the wrist,
+    ``own`` those of them nearest the registered arm or hand. Each turn of the grid is scored by the mean
+    distance, capped at ``cap``, both ways (the turned hand to ``around``; ``own`` to the turned hand); returns
+    the best _HAND_PROPOSALS turns at least _HAND_PROPOSAL_APART from the identity and from each other."""
+    Rs = _hand_grid()
+    nh, no = _HAND_SCORE_POINTS
+    h = hand[rng.choice(len(hand), min(nh, len(hand)), replace=False)]
+    o = own[rng.choice(len(own), min(no, len(own)), replace=False)]
+    # (a query bounded by the cap is ~3x faster: the turns that throw the hand far are most of the work)
+    d1 = cKDTree(around).query(np.einsum("rij,nj->rni", Rs, h).reshape(-1, 3), distance_upper_bound=cap,
+                               workers=1)[0]
+    d2 = cKDTree(hand).query(np.einsum("rji,nj->rni", Rs, o).reshape(-1, 3), distance_upper_bound=cap,
+                             workers=1)[0]  # o turned back
+    score = np.minimum(d1, cap).reshape(len(Rs), -1).mean(1) + np.minimum(d2, cap).reshape(len(Rs), -1).mean(1)
+    kept = [np.eye(3)]
+    for j in np.argsort(score, kind="stable"):
+        if len(kept) > _HAND_PROPOSALS:
+            break
+        cos = np.clip((np.einsum("kij,ij->k", np.array(kept), Rs[j]) - 1.0) / 2.0, -1.0, 1.0)
+        if np.arccos(cos).min() >= _HAND_PROPOSAL_APART:
+            kept.append(Rs[j])
+    return kept[1:]
+
+
+def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
+    """---- 7. the hands' search on the finished registration ``fin`` (its registration ``base``); returns the
+    registration (its embedding not yet redone) and the hands it turned."""
     from .posing import bone_parts
 
     parts = bone_parts(skel)
-    out = dict(fin)
     nv = base.ns
     W = sp.csr_matrix(weights)
-    B = skel.n_bones
-    changed = []
-    for side in sides:
+    posed, joints, Rw = fin["posed"], fin["joints"], fin["Rw"]
+    hands = []
+    for side in ("hand_l", "hand_r"):
         chain = np.flatnonzero(parts == side)
         if len(chain) == 0:
             continue
@@ -567,45 +596,59 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed, sides=
         tv = np.flatnonzero(np.asarray(W[:, chain].sum(1)).ravel() > 0.5)
         if len(tv) < 20:  # a rig without a skinned hand there
             continue
-        posed = out["posed"]
-        wrist = out["joints"][hb]
+        wrist = joints[hb]
+        dist = np.linalg.norm(P - wrist, axis=1)
         reach = float(np.max(np.linalg.norm(posed[tv] - wrist, axis=1)))
-        local = np.flatnonzero(np.linalg.norm(P - wrist, axis=1) < _HAND_RADIUS * reach)
+        local = np.flatnonzero(dist < _HAND_RADIUS * reach)
         if len(local) < 50:
             continue
         rng = np.random.default_rng(seed + 11)
         sel = local if len(local) <= _HAND_POINTS else np.sort(rng.choice(local, _HAND_POINTS, replace=False))
-        lam_bones = np.full(B, 1e6)
-        lam_bones[chain] = 1.0
-        forearm = out["joints"][hb] - out["joints"][skel.parents[hb]]
+        near = np.flatnonzero(dist < reach)
+        armv = np.asarray(W[:, np.isin(parts, (side.replace("hand", "arm"), side))].sum(1)).ravel() > 0.5
+        own = near[armv[cKDTree(posed).query(P[near], workers=1)[1]]]
+        hands.append(dict(side=side, chain=chain, tv=tv, wrist=wrist, reach=reach, local=local, sel=sel, near=near,
+                          own=own, rng=rng))
 
-        def fit(R):
-            r = base.copy()
-            r.T, r.Tn = P[sel], nrm[sel]
-            r.tree_T = cKDTree(r.T)
-            r.tsel = tv
-            R2, t2 = R, out["trans"]
-            for max_d, cmin, both in _HAND_STEPS:
-                R2, t2, _ = r.step(R2, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
-                                   lam_trans=1e6)
-            p2 = r.posed(R2, t2)[0][:nv]
-            return float(explained(p2, local)[0].mean()), R2, t2
+    def propose(h):
+        if len(h["own"]) < 50:
+            return []
+        w = h["wrist"]
+        return _hand_proposals(posed[h["tv"]] - w, P[h["near"]] - w,
+                               P[h["own"]] - w, 0.15 * h["reach"], h["rng"])
 
-        q0 = float(explained(posed, local)[0].mean())
-        starts = [out["Rw"]]
-        for Q in _hand_turns(forearm):
-            R = out["Rw"].copy()
-            R[chain] = Q @ R[chain]
-            starts.append(R)
-        cands = fork_map(fit, starts, _WORKERS)
+    def fit(job):
+        h, Q = job
+        R = Rw.copy()
+        R[h["chain"]] = Q @ R[h["chain"]]  # the hand turned about its wrist
+        lam_bones = np.full(skel.n_bones, 1e6)
+        lam_bones[h["chain"]] = 1.0
+        r = base.copy()
+        r.T, r.Tn = P[h["sel"]], nrm[h["sel"]]
+        r.tree_T = cKDTree(r.T)
+        r.tsel = h["tv"]
+        t2 = fin["trans"]
+        for max_d, cmin, both in _HAND_STEPS:
+            R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
+                              lam_trans=1e6)
+        return float(explained(r.posed(R, t2)[0][:nv], h["local"])[0].mean()), R[h["chain"]]
+
+    turns = fork_map(propose, hands, _WORKERS)
+    jobs = [(h, Q) for h, hq in zip(hands, turns) for Q in [np.eye(3)] + hq]
+    done = iter(fork_map(fit, jobs, _WORKERS))
+    out, R_out, changed = dict(fin), Rw.copy(), []
+    for h, hq in zip(hands, turns):
+        cands = [next(done) for _ in range(1 + len(hq))]
         qs = [c_[0] for c_ in cands]
-        info.setdefault(f"{side}_search", []).append([round(q0, 4)] + [round(q, 4) for q in qs])
+        q0 = float(explained(posed, h["local"])[0].mean())
+        info[f"{h['side']}_search"] = [round(q0, 4)] + [round(q, 4) for q in qs]
         j = int(np.argmax(qs))
-        if qs[j] > max(q0, qs[0]) + _HAND_MARGIN:
-            q, R2, t2 = cands[j]
-            posed_all, _, G = base.posed(R2, t2)
-            out.update(Rw=R2, trans=t2, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
-            changed.append(side)
+        if j > 0 and qs[j] > max(q0, qs[0]) + _HAND_MARGIN:
+            R_out[h["chain"]] = cands[j][1]
+            changed.append(h["side"])
+    if changed:
+        posed_all, _, G = base.posed(R_out, fin["trans"])
+        out.update(Rw=R_out, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
     return out, tuple(changed)
 
 
@@ -1454,15 +1497,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False, threads=_WORKERS)
     if refine and hand_search:
-        # ---- 7. each hand turned a few ways about its wrist, refitted alone, kept turned where it explains the
-        # target near it better
-        sides, turned = ("hand_l", "hand_r"), False
-        base = reg.with_state(fin["state"])  # (the hands' refits change no shape or scale)
-        for _ in range(_HAND_ROUNDS):  # a hand left as it was would be left so again: searched no more
-            fin, sides = _refit_hands(fin, base, P, nrm, skel, template.weights, explained, info, seed, sides)
-            turned = turned or bool(sides)
-            if not sides:
-                break
+        # ---- 7. each hand turned about its wrist where the target near it says so
+        fin, turned = _refit_hands(fin, reg.with_state(fin["state"]), P, nrm, skel, template.weights, explained,
+                                   info, seed)  # (the hands' refits change no shape or scale)
         if turned and not subset:  # the turned registration's embedding (below for a large target)
             fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if subset:  # the choice's embedding of every target point

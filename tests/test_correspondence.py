@@ -521,9 +521,42 @@ def test_mislabelled_tips_relabelled_from_the_axes(tpl):
     assert e.mean() < 0.08, f"mean {e.mean() * 100:.1f} cm"
 
 
+def test_hand_proposals_find_a_turned_hand(tpl):
+    """A hand turned 40 degrees about an oblique axis at the wrist (scanned: 2 mm noise, its forearm beside it)
+    is found among the rigid turns proposed for refitting; a hand left as it is gets no turn near the identity."""
+    import scipy.sparse as sp
+
+    from o3dskin.correspondence import _HAND_PROPOSAL_APART, _hand_grid, _hand_proposals
+    from o3dskin.posing import bone_parts
+    from o3dskin.skeleton import axis_angle_to_matrix
+
+    grid = _hand_grid()
+    assert len(grid) == 257 and np.allclose(grid[0], np.eye(3))
+    skel, V = tpl.skeleton, tpl.vertices
+    parts = bone_parts(skel)
+    chain = np.flatnonzero(parts == "hand_l")
+    hb = int(chain[~np.isin(skel.parents[chain], chain)][0])
+    W = sp.csr_matrix(tpl.weights)
+    hand = V[np.asarray(W[:, chain].sum(1)).ravel() > 0.5] - tpl.joints[hb]
+    arm = V[np.asarray(W[:, parts == "arm_l"].sum(1)).ravel() > 0.5] - tpl.joints[hb]
+    arm = arm[np.linalg.norm(arm, axis=1) < np.linalg.norm(hand, axis=1).max()]
+    rng = np.random.default_rng(0)
+
+    def angle(A, B):
+        return np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1)))
+
+    Q = axis_angle_to_matrix(np.array([0.5, -0.3, 0.4]))  # 40.5 degrees
+    scan = np.vstack([hand @ Q.T, arm]) + rng.normal(0, 0.002, (len(hand) + len(arm), 3))
+    props = _hand_proposals(hand, scan, scan, 0.03, np.random.default_rng(1))
+    assert 1 <= len(props) and min(angle(P, Q) for P in props) < 15.0
+    still = np.vstack([hand, arm]) + rng.normal(0, 0.002, (len(hand) + len(arm), 3))
+    props = _hand_proposals(hand, still, still, 0.03, np.random.default_rng(1))
+    assert all(angle(P, np.eye(3)) >= np.degrees(_HAND_PROPOSAL_APART) - 1e-6 for P in props)
+
+
 @pytest.mark.slow
 def test_hand_search_turns_a_misplaced_hand_back(tpl):
-    """Free, fully sampled hands registered 30-40 degrees off (fingers 8-12 cm from the truth) are turned back by
+    """Free, fully sampled hands registered 35-40 degrees off (fingers 6-12 cm from the truth) are turned back by
     ``hand_search``: the hands' joints get closer to the truth, the rest of the map stays."""
     from o3dskin.posing import bone_parts
     from o3dskin.rig import skeleton_joints
@@ -538,8 +571,8 @@ def test_hand_search_turns_a_misplaced_hand_back(tpl):
         J = skeleton_joints(tpl, sh, cor, "auto")
         out[hs] = (np.linalg.norm(J - c.joints, axis=1)[hands].mean(), _err(cor, gt).mean(), cor.info)
     assert any(k.endswith("_search") for k in out[True][2]) and not any(k.endswith("_search") for k in out[False][2])
-    # measured: hand joints 69 -> 29 mm, map 1.10 -> 0.59 cm
-    assert out[True][0] < 0.6 * out[False][0], f"hand joints {out[False][0] * 1000:.0f} -> {out[True][0] * 1000:.0f} mm"
+    # measured: hand joints 69 -> 26 mm, map 1.10 -> 0.59 cm
+    assert out[True][0] < 0.5 * out[False][0], f"hand joints {out[False][0] * 1000:.0f} -> {out[True][0] * 1000:.0f} mm"
     assert out[True][1] < out[False][1] + 0.002
 
 
