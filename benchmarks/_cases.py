@@ -35,21 +35,22 @@ def gt_correspondence(case, shape, template) -> Correspondence:
                           _template=template, _target=shape)
 
 
-def corr_key(shape, seed: int, shared_topology: bool = True) -> str:
+def corr_key(shape, seed: int, shared_topology: bool = True, hand_search: bool = False) -> str:
     h = hashlib.sha1(_CODE)
     h.update(np.ascontiguousarray(shape.points).tobytes())
     h.update(np.ascontiguousarray(shape.faces).tobytes())
-    h.update(str(seed).encode() + (b"" if shared_topology else b"-general"))
+    h.update(str(seed).encode() + (b"" if shared_topology else b"-general") + (b"-hands" if hand_search else b""))
     return h.hexdigest()[:20]
 
 
-def auto_correspondence(template, shape, seed: int, cache: Path | None, shared_topology: bool = True) -> Correspondence:
+def auto_correspondence(template, shape, seed: int, cache: Path | None, shared_topology: bool = True,
+                        hand_search: bool = False) -> Correspondence:
     """correspond() with a disk cache (``info['t_total']`` is the uncached run's time); ``shared_topology=False``:
-    the automatic map even for targets with the template's triangulation."""
+    the automatic map even for targets with the template's triangulation; ``hand_search`` as rig() passes it."""
     path = None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
-        path = cache / f"corr-{corr_key(shape, seed, shared_topology)}.npz"
+        path = cache / f"corr-{corr_key(shape, seed, shared_topology, hand_search)}.npz"
         if path.exists():
             with np.load(path, allow_pickle=False) as z:
                 fields = {k: z[k] for k in CORR_FIELDS}
@@ -58,7 +59,7 @@ def auto_correspondence(template, shape, seed: int, cache: Path | None, shared_t
                 corr.info = {"t_total": float(z["t_total"]), "cached": True}
             return corr
     t0 = time.perf_counter()
-    corr = correspond(template, shape, seed=seed, shared_topology=shared_topology)
+    corr = correspond(template, shape, seed=seed, shared_topology=shared_topology, hand_search=hand_search)
     dt = time.perf_counter() - t0
     corr.info.setdefault("t_total", dt)
     if path is not None:

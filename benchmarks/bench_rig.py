@@ -326,6 +326,8 @@ def main(argv=None):
                     help="the automatic map even for targets with the template's triangulation (same-topology "
                          "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--cache", default=None, help="correspondence cache folder ('' = no cache)")
+    ap.add_argument("--no-hand-search", dest="hand_search", action="store_false",
+                    help="correspondences without the hand search (rig() runs it by default)")
     ap.add_argument("--dump", default=None, help="also write the per-target numbers as JSON")
     ap.add_argument("--write", default=None, help="write the tables into this markdown file")
     ap.add_argument("--figure", default=None, help="only render the Figure 5-6-style comparison into this .png")
@@ -355,7 +357,8 @@ def main(argv=None):
                 if mp == "GT":
                     corr, W = gt_correspondence(c, sh, tpl), c.weights[idx]
                 else:
-                    corr = auto_correspondence(tpl, sh, i, cache, shared_topology=not a.general)
+                    corr = auto_correspondence(tpl, sh, i, cache, shared_topology=not a.general,
+                                               hand_search=a.hand_search)
                     W = transferred_weights(tpl, sh, corr)
                 res = run_case(tpl, c, sh, corr, W, ref_tpl, ref_raw)
                 res["map_mm"] = float(np.linalg.norm(corr.template_points - c.template_points[idx], axis=1).mean()
@@ -406,7 +409,8 @@ Command: `{cmd}` — {date}, 2 cores, no GPU.
 
 {a.n} generated MakeHuman cases per kind (seed {a.seed}; pose styles cycled over {', '.join(STYLES)}; random body
 shapes, yaw and offset), template = the embedded MakeHuman body (game_engine rig, 53 bones). Maps: "GT" = the
-generator's true correspondence (this step's own error), "auto" = `o3dskin.correspondence.correspond`.
+generator's true correspondence (this step's own error), "auto" = `o3dskin.correspondence.correspond`
+{"with the hand search, as `rig()` runs it" if a.hand_search else "without the hand search (`--no-hand-search`)"}.
 
 * Joint error: distance of each transferred joint head to the true posed joint, over the 52 skinned bones (the
   weightless floor handle `Root` is a placement convention, not a joint of the body), mean and max per target,

@@ -352,9 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ignore-topology", action="store_true",
                    help="map a target with the template's own vertices and triangles automatically too (it is "
                         "otherwise mapped vertex for vertex)")
-    r.add_argument("--hand-search", action="store_true",
-                   help="also try each registered hand turned about its wrist and keep the turn that fits the "
-                        "target better: better hands and fingers on noisy scans, ~1.5 s slower")
+    r.add_argument("--no-hand-search", dest="hand_search", action="store_false",
+                   help="skip the search for better-turned hands (each registered hand tried turned about its "
+                        "wrist, kept turned where the target says so): ~0.3-0.6 s faster, hands and fingers "
+                        "placed less well on scans")
     r.add_argument("--scale", type=float, default=None,
                    help="multiply the target's coordinates by this first: o3dskin works in metres (0.001 for a "
                         "scan in millimetres, 0.01 for centimetres); the rig is written in metres")

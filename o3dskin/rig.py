@@ -208,7 +208,7 @@ def skeleton_joints(template, shape, corr, method: str = "auto") -> np.ndarray:
 
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,
         rest_mode: str = "schedule", skeleton_method: str = "auto", shared_topology: bool = True,
-        hand_search: bool = False) -> RiggedTarget:
+        hand_search: bool = True) -> RiggedTarget:
     """Rig ``target`` (a path, an Open3D mesh / point cloud, an (n, 3) array, (points, faces), a Shape) with
     ``template`` (default: the embedded MakeHuman body with the game_engine rig).
 
@@ -218,8 +218,9 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     ~0.5 s on a 60k-point cloud), ``p2p`` (the regressor through the point-to-point map) or ``registration``
     (the registered, body-adapted template's own joints, free); errors of each in docs/benchmarks_rig.md.
     ``shared_topology``: a mesh with the template's own vertices and triangles is mapped vertex for vertex
-    (:func:`o3dskin.correspondence.correspond`); ``False``: the automatic map for it too. ``hand_search``: the
-    correspondence's search for better-placed hands (slower; :func:`o3dskin.correspondence.correspond`).
+    (:func:`o3dskin.correspondence.correspond`); ``False``: the automatic map for it too. ``hand_search``
+    (default on here, off in :func:`o3dskin.correspondence.correspond`): each registered hand tried turned about
+    its wrist and kept turned where the target says so (better hands and fingers on scans; ~0.3-0.6 s).
     ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
     registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`),
     or one whose head, arm or leg it explains poorly (``doubtful_parts``), raises an

@@ -50,7 +50,7 @@ def fake_rig(monkeypatch, case_rig):
     calls = []
 
     def fake(target, template=None, *, method="refined", landmarks=None, seed=0, progress=None,
-             skeleton_method="auto", shared_topology=True, hand_search=False):
+             skeleton_method="auto", shared_topology=True, hand_search=True):
         calls.append(dict(n=target.n_points, template=template.name, method=method, landmarks=landmarks, seed=seed,
                           skeleton=skeleton_method, shared_topology=shared_topology, hand_search=hand_search))
         if progress is not None:
@@ -91,16 +91,16 @@ def test_rig_to_npz_and_glb(capsys, files, tmp_path, fake_rig):
                          "--seed", "3")
     assert code == 0, err
     assert fake_rig[-1] == dict(n=2500, template="makehuman/game_engine", method="p2p", landmarks=None, seed=3,
-                                skeleton="auto", shared_topology=True, hand_search=False)
+                                skeleton="auto", shared_topology=True, hand_search=True)
     assert "r.npz" in out and "2500 points" in out
     from o3dskin.animate import load_rig
 
     assert load_rig(tmp_path / "r.npz").n_points == 2500
     code, out, err = run(capsys, "rig", files / "target.ply", "--rig", "cmu_mb", "-o", tmp_path / "r.glb",
-                         "--skeleton", "registration", "--ignore-topology", "--hand-search")
+                         "--skeleton", "registration", "--ignore-topology", "--no-hand-search")
     assert code == 0, err
     assert fake_rig[-1]["template"] == "makehuman/cmu_mb" and fake_rig[-1]["skeleton"] == "registration"
-    assert fake_rig[-1]["shared_topology"] is False and fake_rig[-1]["hand_search"] is True
+    assert fake_rig[-1]["shared_topology"] is False and fake_rig[-1]["hand_search"] is False
     assert load_rig(tmp_path / "r.glb").n_points == 2500
 
 
