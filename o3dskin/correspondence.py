@@ -1044,10 +1044,12 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
     to those pairs (``info["shared_triangulation"]`` says whether it was, or why not: a mirrored copy or another
     body under the same triangles gets the automatic map). ``False``: always the automatic map.
 
-    ``hand_search``: after everything else, each registered hand is tried turned about its wrist and refitted
-    alone, and kept turned where it explains the target near it better (a hand that settled 30-50 degrees off,
-    its fingers 8-16 cm from the truth). Better hands on noisy clouds (the benchmark's clouds: joints 15.3 / 55.0
-    -> 12.0 / 42.2 mm mean / max, map 0.72 -> 0.65 cm), about 1.5 s more on a 50k-point cloud; off by default.
+    ``hand_search``: after everything else, each registered hand, held rigid, is scored turned about its wrist
+    over a grid of turns; the best two are refitted alone and kept where they explain the target near the hand
+    better (a hand that settled 30-50 degrees off, its fingers 8-16 cm from the truth). Better hands on clouds
+    and remeshes (the benchmark's clouds: joints 15.3 / 55.0 -> 11.0 / 37.3 mm mean / max, map 0.72 -> 0.63 cm;
+    remeshed joints 8.0 / 38.1 -> 4.5 / 24.3 mm), ~0.3-0.7 s more; off by default here, on in
+    :func:`o3dskin.rig.rig`.
     """
     from .basis import _blas_single_thread
 
