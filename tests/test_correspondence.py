@@ -555,9 +555,10 @@ def test_hand_proposals_find_a_turned_hand(tpl):
 
 
 @pytest.mark.slow
-def test_hand_search_turns_a_misplaced_hand_back(tpl):
+def test_hand_search_turns_a_misplaced_hand_back(tpl, monkeypatch):
     """Free, fully sampled hands registered 35-40 degrees off (fingers 6-12 cm from the truth) are turned back by
-    ``hand_search``: the hands' joints get closer to the truth, the rest of the map stays."""
+    ``hand_search``: the hands' joints get closer to the truth, the rest of the map stays; the search shared with
+    a forked process gives the map it gives in this process alone."""
     from o3dskin.posing import bone_parts
     from o3dskin.rig import skeleton_joints
 
@@ -574,6 +575,10 @@ def test_hand_search_turns_a_misplaced_hand_back(tpl):
     # measured: hand joints 69 -> 26 mm, map 1.10 -> 0.59 cm
     assert out[True][0] < 0.5 * out[False][0], f"hand joints {out[False][0] * 1000:.0f} -> {out[True][0] * 1000:.0f} mm"
     assert out[True][1] < out[False][1] + 0.002
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    here = correspond(tpl, sh, seed=4, hand_search=True)
+    assert here.info["hand_l_search"] == out[True][2]["hand_l_search"]
+    assert np.array_equal(here.template_points, cor.template_points)
 
 
 @pytest.mark.slow
