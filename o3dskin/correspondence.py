@@ -634,6 +634,7 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
         return float(explained(r.posed(R, t2)[0][:nv], h["local"])[0].mean()), R[h["chain"]]
 
     turns = fork_map(propose, hands, _WORKERS)
+    hands, turns = [h for h, hq in zip(hands, turns) if hq], [hq for hq in turns if hq]  # (nothing to try)
     jobs = [(h, Q) for h, hq in zip(hands, turns) for Q in [np.eye(3)] + hq]
     done = iter(fork_map(fit, jobs, _WORKERS))
     out, R_out, changed = dict(fin), Rw.copy(), []
