@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Hand search benchmark: `correspond(..., hand_search=True)` against the default on the generated clouds.
 
-    python benchmarks/bench_hands.py [--n 12] [--seed 0] [--kind cloud]
+    python benchmarks/bench_hands.py [--n 12] [--seed 0] [--kind cloud] [--points N]
 
 Per target: the skeleton's joint error (rig()'s default joints, the registration's, mm: mean and worst over the
 skinned bones), the map's mean error (cm) and the correspondence's time, with and without the search; the table
@@ -29,6 +29,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=12)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--kind", default="cloud", choices=("cloud", "remeshed"))
+    ap.add_argument("--points", type=int, default=None, help="clouds of this many points (e.g. 3000: sparse scans)")
     a = ap.parse_args()
     warnings.simplefilter("ignore")
     tpl = load_template()
@@ -36,7 +37,7 @@ def main() -> None:
     correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)  # warm the caches
     res = {False: [], True: []}
     for i in range(a.n):
-        c = Generator(a.seed).case(i, kind=a.kind, style=styles[i % len(styles)])
+        c = Generator(a.seed).case(i, kind=a.kind, style=styles[i % len(styles)], n_points=a.points)
         sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
         skinned = np.asarray(c.weights.sum(0)).ravel() > 0
         line = f"{a.kind} {i:2d} {c.style:8s}"

@@ -578,6 +578,13 @@ def _hand_proposals(hand: np.ndarray, around: np.ndarray, own: np.ndarray, cap: 
     return kept[1:]
 
 
+def _clear_gain(d: np.ndarray) -> bool:
+    """Whether per-point gains ``d`` (of how well a turned hand explains the points near it) make a turn worth
+    keeping: a mean gain above _HAND_MARGIN and above twice its standard error (a sparse scan's hand has few
+    points, and its turns' scores are noisy: 3k-point clouds had hands turned the wrong way on a gain of 0.01)."""
+    return bool(len(d) and d.mean() > max(_HAND_MARGIN, 2.0 * d.std() / np.sqrt(len(d))))
+
+
 def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     """---- 7. the hands' search on the finished registration ``fin`` (its registration ``base``); returns the
     registration (its embedding not yet redone) and the hands it turned."""
@@ -631,7 +638,7 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
         for max_d, cmin, both in _HAND_STEPS:
             R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
                               lam_trans=1e6)
-        return float(explained(r.posed(R, t2)[0][:nv], h["local"])[0].mean()), R[h["chain"]]
+        return explained(r.posed(R, t2)[0][:nv], h["local"])[0], R[h["chain"]]
 
     turns = fork_map(propose, hands, _WORKERS)
     hands, turns = [h for h, hq in zip(hands, turns) if hq], [hq for hq in turns if hq]  # (nothing to try)
@@ -640,11 +647,11 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     out, R_out, changed = dict(fin), Rw.copy(), []
     for h, hq in zip(hands, turns):
         cands = [next(done) for _ in range(1 + len(hq))]
-        qs = [c_[0] for c_ in cands]
-        q0 = float(explained(posed, h["local"])[0].mean())
-        info[f"{h['side']}_search"] = [round(q0, 4)] + [round(q, 4) for q in qs]
+        e0 = explained(posed, h["local"])[0]
+        qs = [float(c_[0].mean()) for c_ in cands]
+        info[f"{h['side']}_search"] = [round(float(e0.mean()), 4)] + [round(q, 4) for q in qs]
         j = int(np.argmax(qs))
-        if j > 0 and qs[j] > max(q0, qs[0]) + _HAND_MARGIN:
+        if j > 0 and _clear_gain(cands[j][0] - (e0 if e0.mean() > qs[0] else cands[0][0])):
             R_out[h["chain"]] = cands[j][1]
             changed.append(h["side"])
     if changed:

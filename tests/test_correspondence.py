@@ -554,6 +554,23 @@ def test_hand_proposals_find_a_turned_hand(tpl):
     assert all(angle(P, np.eye(3)) >= np.degrees(_HAND_PROPOSAL_APART) - 1e-6 for P in props)
 
 
+def test_a_hand_turn_is_kept_on_a_clear_gain_only():
+    """A turned hand is kept where it explains the points near it better by the margin and beyond the noise of
+    that gain: the same mean gain over few, noisy points is not enough, nor a gain below the margin."""
+    from o3dskin.correspondence import _HAND_MARGIN, _clear_gain
+
+    rng = np.random.default_rng(0)
+
+    def gains(n, mean, spread):
+        d = rng.normal(0.0, spread, n)
+        return d - d.mean() + mean
+
+    assert _clear_gain(gains(2000, 2 * _HAND_MARGIN, 0.2))  # a dense hand: standard error 0.0045
+    assert not _clear_gain(gains(60, 2 * _HAND_MARGIN, 0.2))  # a sparse one: 0.026
+    assert not _clear_gain(gains(2000, 0.5 * _HAND_MARGIN, 0.01))  # below the margin
+    assert not _clear_gain(np.zeros(0))
+
+
 @pytest.mark.slow
 def test_hand_search_turns_a_misplaced_hand_back(tpl, monkeypatch):
     """Free, fully sampled hands registered 35-40 degrees off (fingers 6-12 cm from the truth) are turned back by
