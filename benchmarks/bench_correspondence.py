@@ -35,6 +35,8 @@ def main():
                          "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--sparse", action="store_true",
                     help="the main set's --n point-cloud cases instead, sampled with 3000 and with 8000 points")
+    ap.add_argument("--hand-search", action="store_true",
+                    help="correspond(..., hand_search=True), as rig() runs it (off by default in correspond())")
     ap.add_argument("--repeat", type=int, default=1,
                     help="time each case this many times (the same map each time) and report the fastest, with the "
                          "first run's time beside it: the machine's speed drifts by up to ~1.5x")
@@ -62,7 +64,7 @@ def main():
         for rep in range(max(1, a.repeat)):
             t0 = time.perf_counter()
             sh = clean(as_shape(c.points, c.faces if len(c.faces) else None))
-            cor = correspond(tpl, sh, seed=cseed, shared_topology=not a.general)
+            cor = correspond(tpl, sh, seed=cseed, shared_topology=not a.general, hand_search=a.hand_search)
             times.append(time.perf_counter() - t0)
             if rep == 0:
                 first = cor.template_points
