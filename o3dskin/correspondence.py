@@ -594,6 +594,7 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     nv = base.ns
     W = sp.csr_matrix(weights)
     posed, joints, Rw = fin["posed"], fin["joints"], fin["Rw"]
+    tree = cKDTree(posed)  # which registered vertex each target point near a wrist is nearest
     hands = []
     for side in ("hand_l", "hand_r"):
         chain = np.flatnonzero(parts == side)
@@ -613,31 +614,30 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
         sel = local if len(local) <= _HAND_POINTS else np.sort(rng.choice(local, _HAND_POINTS, replace=False))
         near = np.flatnonzero(dist < reach)
         armv = np.asarray(W[:, np.isin(parts, (side.replace("hand", "arm"), side))].sum(1)).ravel() > 0.5
-        own = near[armv[cKDTree(posed).query(P[near], workers=1)[1]]]
+        own = near[armv[tree.query(P[near], workers=1)[1]]]
+        if len(own) < 50:
+            continue
+        lam_bones = np.full(skel.n_bones, 1e6)  # only the hand's bones free
+        lam_bones[chain] = 1.0
         hands.append(dict(side=side, chain=chain, tv=tv, wrist=wrist, reach=reach, local=local, sel=sel, near=near,
-                          own=own, rng=rng))
+                          own=own, rng=rng, lam_bones=lam_bones))
 
     def propose(h):
-        if len(h["own"]) < 50:
-            return []
         w = h["wrist"]
-        return _hand_proposals(posed[h["tv"]] - w, P[h["near"]] - w,
-                               P[h["own"]] - w, 0.15 * h["reach"], h["rng"])
+        return _hand_proposals(posed[h["tv"]] - w, P[h["near"]] - w, P[h["own"]] - w, 0.15 * h["reach"], h["rng"])
 
     def fit(job):
         h, Q = job
         R = Rw.copy()
         R[h["chain"]] = Q @ R[h["chain"]]  # the hand turned about its wrist
-        lam_bones = np.full(skel.n_bones, 1e6)
-        lam_bones[h["chain"]] = 1.0
         r = base.copy()
         r.T, r.Tn = P[h["sel"]], nrm[h["sel"]]
         r.tree_T = cKDTree(r.T)
         r.tsel = h["tv"]
         t2 = fin["trans"]
         for max_d, cmin, both in _HAND_STEPS:
-            R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
-                              lam_trans=1e6)
+            R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both,
+                              lam_bones=h["lam_bones"], lam_trans=1e6)
         return explained(r.posed(R, t2)[0][:nv], h["local"])[0], R[h["chain"]]
 
     turns = fork_map(propose, hands, _WORKERS)
