@@ -1168,15 +1168,17 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         ids = np.concatenate([nv + np.array([b for _, b in both], np.int64), td["tips"]])
         roles = np.concatenate([[keysS[a][0] for a, _ in both], np.arange(5)])
         tgt = np.vstack([_trimmed_centroids(RgS[iS], Ps), Ps[tipS[perm]]])
+        tip = np.arange(len(ids)) >= len(iS)  # the tips' own pairs (the rest: ring centroids)
         if lm is not None and len(lm):
             rep = max(1, len(ids) // (4 * len(lm)))
             ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
             roles = np.concatenate([roles, np.full(rep * len(lm), -1)])
             tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
+            tip = np.concatenate([tip, np.zeros(rep * len(lm), bool)])
         dropped = [TIP_ROLES[q] for q in absent]
         if absent:
             keep = ~np.isin(roles, absent + [5])
-            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
+            ids, tgt, roles, tip = ids[keep], tgt[keep], roles[keep], tip[keep]
         Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under, a head
         # fused with the hands raised onto it): its rings cannot fit; drop that limb (and the torso rings, whose
@@ -1193,6 +1195,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if len(present) <= 2 or med[worst] <= max(0.05, 2.5 * float(np.median(others))):
                 break
             keep = (roles != worst) & (roles != 5)
+            if worst == 0:
+                # a head dropped keeps its tip: the top of the head (settled away from the feet) is sound where
+                # its rings are not (raised hands on the head shortcut them); without it a raised-arms cloud with
+                # exact normals ended with its arms on the head, or its legs crossed
+                keep |= (roles == 0) & tip
             if TIP_ROLES[worst].startswith("hand"):
                 # the labelling with this hand's rings kept (and the limbs dropped so far dropped), for a second
                 # look: a raised or bent arm whose hand merely fits worse than the rest. Each dropped hand gets
@@ -1200,7 +1207,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 # left hand first, and keeping it also keeps the wrong tip
                 kept.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_limbs_down(skel, Rw, dropped), trans=trans,
                                  scale=scale, hand_kept=TIP_ROLES[worst]))
-            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
+            ids, tgt, roles, tip = ids[keep], tgt[keep], roles[keep], tip[keep]
             Rw, trans, scale, dist = fit(r, ids, tgt)
             dropped.append(TIP_ROLES[worst])
         # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down; a
@@ -1216,6 +1223,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
         dropped = f.pop("dropped")
         info[f"hypothesis_{h}_pairs"] = f["pair"]
+        info[f"hypothesis_{h}_tips"] = [int(x) for x in f["perm"]]
         info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == q])), 4) if np.any(roles == q) else None
                                          for q in range(6)]
         if dropped:
@@ -1499,6 +1507,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if j > 0:
             c, fin = (x, fx) if j == 1 else (y, fy)
     info["judged_confidence"] = float(fin["conf"].mean())  # what the choices compared (before step 6)
+    info["t_choice"] = time.perf_counter() - t0
     if refine and _POST:
         # ---- 6. the choice made, its registration converged with little damping, last pairing target points
         # with the template only
@@ -1506,12 +1515,14 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # (nothing runs beside it: each step on both cores)
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False, threads=_WORKERS)
+    info["t_post"] = time.perf_counter() - t0
     if refine and hand_search:
         # ---- 7. each hand turned about its wrist where the target near it says so
         fin, turned = _refit_hands(fin, reg.with_state(fin["state"]), P, nrm, skel, template.weights, explained,
                                    info, seed)  # (the hands' refits change no shape or scale)
         if turned and not subset:  # the turned registration's embedding (below for a large target)
             fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
+    info["t_hands"] = time.perf_counter() - t0
     if subset:  # the choice's embedding of every target point
         fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
