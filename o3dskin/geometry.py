@@ -35,8 +35,6 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from ._parallel import call as _call
-from ._parallel import fork_map
 
 __all__ = [
     "GeometryError", "GeometryFileNotFoundError", "Shape", "load_geometry", "as_shape", "clean",
@@ -769,6 +767,74 @@ def _directions26() -> np.ndarray:
     return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
+def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarray, *,
+                   off_plane: float = 1.0) -> np.ndarray:
+    """Consistently oriented, outward copy of unoriented ``normals`` (n, 3) of ``points`` (n, 3).
+
+    Hoppe's minimum spanning tree over the ``neighbours`` graph ((n, k) indices; entries equal to the row's own
+    index are ignored), an edge costing ``1 - |n_i . n_j|`` (tangent planes alike) plus ``off_plane`` times the
+    mean ``|n . e|`` of its direction ``e`` along the two normals: an edge across a gap (an arm against the torso,
+    the inner thighs) leaves the tangent planes and costs more, so the orientation rarely crosses between two
+    facing surfaces. Each point's sign is the product of the signs along its tree path (pointer jumping,
+    vectorised). Each connected part of the graph is turned outward by its own vote (:func:`_outward_vote`);
+    parts under ``max(100, 1%)`` of the points follow their nearest point of the larger parts."""
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
+
+    P = np.asarray(points, np.float64)
+    N = np.asarray(normals, np.float64)
+    n = len(P)
+    nb = np.asarray(neighbours, np.int64)
+    i = np.repeat(np.arange(n), nb.shape[1])
+    j = nb.ravel()
+    ok = i != j
+    i, j = i[ok], j[ok]
+    e = P[j] - P[i]
+    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
+    ni, nj = N[i], N[j]
+    w = (1.0 - np.abs(np.einsum("ij,ij->i", ni, nj))
+         + 0.5 * off_plane * (np.abs(np.einsum("ij,ij->i", ni, e)) + np.abs(np.einsum("ij,ij->i", nj, e))))
+    # (the graph is read as undirected: an edge listed both ways counts once)
+    T = minimum_spanning_tree(sp.csr_matrix((w + 1e-9, (i, j)), shape=(n, n)))
+    ncomp, lab = connected_components(T, directed=False)
+    # one traversal of the whole forest: a virtual node joined to the first point of every part
+    first = np.full(ncomp, -1, np.int64)
+    first[lab[::-1]] = np.arange(n)[::-1]
+    Tc = T.tocoo()
+    r = np.concatenate([Tc.row, first])
+    c = np.concatenate([Tc.col, np.full(ncomp, n)])
+    F = sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(n + 1, n + 1))
+    _, pred = breadth_first_order(F, n, directed=False, return_predecessors=True)
+    ptr = pred[:n].astype(np.int64)
+    ptr[first] = first
+    sg = np.sign(np.einsum("ij,ij->i", N, N[ptr]))
+    sg[sg == 0] = 1.0
+    for _ in range(64):  # pointer jumping: sg[v] = product of the signs from v up to ptr[v]
+        if np.all(ptr[ptr] == ptr):
+            break
+        sg = sg * sg[ptr]
+        ptr = ptr[ptr]
+    sg = sg * sg[ptr]  # (a part's first point has sign +1)
+    out = N * sg[:, None]
+    # each large part outward by its own vote, the small ones after their nearest larger-part point
+    size = np.bincount(lab, minlength=ncomp)
+    big = size >= max(100, 0.01 * n)
+    if not np.any(big):
+        big = size == size.max()
+    flip = np.ones(ncomp)
+    for q in np.flatnonzero(big):
+        m = lab == q
+        flip[q] = 1.0 if _outward_vote(P[m], out[m]) >= 0 else -1.0
+    out *= flip[lab][:, None]
+    small = ~big[lab]
+    if np.any(small):
+        bi = np.flatnonzero(~small)
+        _, near = cKDTree(P[bi]).query(P[small], workers=-1)
+        agree = np.sign(np.einsum("ij,ij->i", out[small], out[bi[near]]))
+        vote = np.bincount(lab[small], weights=agree, minlength=ncomp)
+        out[small] *= np.where(vote[lab[small]] < 0, -1.0, 1.0)[:, None]
+    return out
+
+
 def _outward_vote(points: np.ndarray, normals: np.ndarray) -> float:
     """In [-1, 1]: > 0 when normals point outward. At the extreme points of the shape along 26 directions
     the outward normal must have a positive component along the direction."""
@@ -824,10 +890,12 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
     return faces
 
 
+_ORIENT_K = 10  # neighbours per point in the orientation graph
+
+
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
                          report: dict, neighbours: np.ndarray, orient_max: int = 12_000,
                          dense_max: int = 120_000) -> np.ndarray:
-    import open3d as o3d
     n = len(points)
     use_given = False
     if given is not None and estimate is not True:
@@ -849,25 +917,16 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
                                  f"nearest), each point its nearest sample point's")
             return nr[_query_coherent(cKDTree(R), points, 1)[1]]
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
-        # consistent orientation (Hoppe's MST, Open3D), on a voxel-grid subsample for large clouds
-        sub = np.arange(n) if n <= orient_max else _voxel_representatives(points, orient_max)
-
-        def oriented(normals_sub):
-            spc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sub]))
-            spc.normals = o3d.utility.Vector3dVector(normals_sub)
-            with _quiet_o3d():
-                spc.orient_normals_consistent_tangent_plane(int(min(15, len(sub) - 1)))
-            return np.asarray(spc.normals).copy()
-
-        if len(sub) == n:
-            normals = oriented(estimate_point_normals(points, neighbours))
+        # consistent orientation (Hoppe's minimum spanning tree, :func:`orient_normals`), on a voxel-grid
+        # subsample for large clouds; every point then follows a nearby sample point
+        normals = estimate_point_normals(points, neighbours)
+        if n <= orient_max:
+            normals = orient_normals(points, normals, neighbours[:, :_ORIENT_K])
         else:
-            # the subsample's orientation (Open3D's, single-threaded, holding the GIL) in a forked process
-            # while this one estimates every point's normal and finds each point's 4 nearest sample points
+            sub = _voxel_representatives(points, orient_max)
             Q = points[sub]
-            sn, (normals, nb) = fork_map(_call, [
-                lambda: oriented(estimate_point_normals(points, neighbours, rows=sub)),
-                lambda: (estimate_point_normals(points, neighbours), _query_coherent(cKDTree(Q), points, 4)[1])])
+            sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K)[1])
+            nb = _query_coherent(cKDTree(Q), points, 4)[1]
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
             # avoids copying the orientation from the opposite side of thin parts
             off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], sn[nb]))

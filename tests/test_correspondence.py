@@ -310,8 +310,8 @@ def test_reliability_flag_and_rig_warning(tpl, monkeypatch):
 
 def test_doubtful_limb_named(tpl, monkeypatch):
     """A reliable map with one arm wrong: its part confidence names it, and rig() warns of that arm; a good map names
-    nothing. The wrong arm: a crouched action pose scanned, whose second look at the arms is switched off (with it,
-    the raised right arm is found: test_second_look_at_each_dropped_hand)."""
+    nothing. The wrong arm: a sparse scan (3000 points) of a raised-arms pose, whose second look at the arms is
+    switched off."""
     import warnings
 
     import o3dskin.correspondence as corr_mod
@@ -321,30 +321,28 @@ def test_doubtful_limb_named(tpl, monkeypatch):
     assert good.doubtful_parts == [] and good.describe_doubts() == ""
     assert min(good.part_confidence[p] for p in ("head", "arm_l", "arm_r", "leg_l", "leg_r")) > 0.8
     monkeypatch.setattr(corr_mod, "_HAND_LOOKS", 0)
-    c = Generator(0).case(9, kind="cloud", style="action")
+    c = Generator(0).case(2, kind="cloud", style="raised", n_points=3000)
     sh = clean(as_shape(c.points))
-    cor = correspond(tpl, sh, seed=9)
+    cor = correspond(tpl, sh, seed=2)
     assert cor.reliable and cor.doubtful_parts == ["arm_r"]
     assert _region_err(tpl, cor, c.template_points[sh.index_map], ["upperarm_r", "lowerarm_r"]) > 0.05
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rig(as_shape(c.points), tpl, seed=9)
+        rig(as_shape(c.points), tpl, seed=2, hand_search=False)
     msgs = [str(w.message) for w in caught if issubclass(w.category, UnreliableCorrespondenceWarning)]
     assert len(msgs) == 1 and "the right arm (0." in msgs[0], msgs
 
 
 def test_second_look_at_each_dropped_hand(tpl):
-    """A crouched action pose scanned, both hands dropped from every labelling (the left rests on the body, the
-    right arm is raised): the left is dropped first, and keeping it would also keep its wrong tip; the second look
-    with the right hand kept (the left still dropped) finds the raised arm (3.4 cm mean, the arm 14+ cm off, with
-    only the first)."""
-    c = Generator(0).case(9, kind="cloud", style="action")
+    """A sparse scan (3000 points) of a crouched action pose, a hand dropped from the labelling: the second look
+    with the right hand kept finds the raised arm (its arm 13 cm off and 4.5 cm mean without the looks)."""
+    c = Generator(0).case(9, kind="cloud", style="action", n_points=3000)
     sh = clean(as_shape(c.points))
     cor = correspond(tpl, sh, seed=9)
     assert cor.info.get("hand_kept") == "hand_r"
     gt = c.template_points[sh.index_map]
     assert _region_err(tpl, cor, gt, ["upperarm_r", "lowerarm_r"]) < 0.03
-    assert _err(cor, gt).mean() < 0.02
+    assert _err(cor, gt).mean() < 0.025
     assert cor.doubtful_parts == []
 
 
@@ -402,16 +400,17 @@ def test_doubtful_map_gets_second_opinions(tpl):
 
 
 def test_dropped_hand_looked_at_again(tpl):
-    """A raised arm whose hand fits its rings badly: the labelling drops that hand and starts the arm hanging
-    down; looked at again with the hand kept, the better explained map wins (5.9 cm without the second look)."""
-    c = Generator(0).case(2, kind="cloud", style="raised")
+    """A hand that fits its rings badly: the labelling drops that hand and starts the arm hanging down; looked at
+    again with the hand kept, the better explained map wins (a sparse scan of a relaxed pose: 12.8 cm without the
+    second look)."""
+    c = Generator(0).case(7, kind="cloud", style="relaxed", n_points=3000)
     sh = clean(as_shape(c.points))
-    cor = correspond(tpl, sh, seed=2)
+    cor = correspond(tpl, sh, seed=7)
     looks = cor.info["hand_looks"]
     assert cor.info.get("hand_kept", "").startswith("hand")
     assert cor.info["judged_confidence"] == pytest.approx(max(looks[-2:]), abs=1e-4)
     e = _err(cor, c.template_points[sh.index_map])
-    assert e.mean() < 0.025, f"mean {e.mean() * 100:.1f} cm"
+    assert e.mean() < 0.015, f"mean {e.mean() * 100:.1f} cm"
 
 
 def test_misplaced_head_tip_dropped(tpl):
@@ -509,16 +508,22 @@ def test_limbs_without_pairs_follow_the_frame_that_is_placed(tpl):
     np.testing.assert_allclose(_limbs_down(sk, Rw, ["foot_l", "foot_r"]), Rw)
 
 
-def test_mislabelled_tips_relabelled_from_the_axes(tpl):
-    """A sparse (8k points) self-contact scan whose every labelling comes out upside down (90 cm off, mean
-    confidence 0.2): registered from the principal axes alone, the template's tips label the target's afresh."""
-    c = Generator(0).case(10, kind="cloud", style="contact", n_points=8000)
+def test_mislabelled_tips_relabelled_from_the_axes(tpl, monkeypatch):
+    """A sparse (3k points) walk scan whose every labelling explains it poorly (mean confidence 0.28): registered
+    from the principal axes alone, the template's tips label the target's afresh — the better explained map, and
+    less than half the error of the labellings' best."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(7).case(5, kind="cloud", style="walk", n_points=3000)
     sh = clean(as_shape(c.points))
-    cor = correspond(tpl, sh, seed=10)
+    cor = correspond(tpl, sh, seed=5)
     assert cor.info["relabelled"][0] < 0.35 and cor.info["judged_confidence"] == pytest.approx(max(cor.info["relabelled"]), abs=1e-4)
     assert cor.reliable
-    e = _err(cor, c.template_points[sh.index_map])
-    assert e.mean() < 0.08, f"mean {e.mean() * 100:.1f} cm"
+    gt = c.template_points[sh.index_map]
+    monkeypatch.setattr(corr_mod, "_RELABEL_BELOW", 0.0)
+    without = correspond(tpl, sh, seed=5)
+    assert "relabelled" not in without.info and not without.reliable
+    assert _err(cor, gt).mean() < 0.5 * _err(without, gt).mean()
 
 
 def test_hand_proposals_find_a_turned_hand(tpl):

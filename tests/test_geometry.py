@@ -452,21 +452,59 @@ def test_load_a_rigged_glb_target():
     assert np.all(np.isfinite(sh.points))
 
 
-def test_cloud_normals_the_same_with_the_orientation_forked_or_not(monkeypatch):
-    """Above 12k points the subsample's orientation runs in a forked process while this one estimates every
-    point's normal: the same normals, bit for bit, as when all runs here; ``rows=`` gives those rows' normals."""
+def test_cloud_normals_oriented_outward_above_the_orientation_sample():
+    """Above 12k points the normals are oriented on a voxel subsample and every point follows a sample point:
+    still outward everywhere; ``rows=`` gives those rows' normals."""
     from o3dskin.geometry import _knn, estimate_point_normals
 
     rng = np.random.default_rng(8)
     true_n = sphere_cloud(20_000, seed=8)
     p = 0.3 * true_n * (1.0 + 0.3 * true_n[:, :1]) + rng.normal(0.0, 0.001, true_n.shape)  # an egg
     forked = clean(p)
-    monkeypatch.setenv("O3DSKIN_FORK", "0")
-    here = clean(p)
-    assert np.array_equal(forked.normals, here.normals) and np.array_equal(forked.points, here.points)
+    assert forked.n_points > 12_000
     assert np.mean(np.einsum("ij,ij->i", forked.normals, true_n[forked.index_map]) > 0) > 0.99  # oriented, outward
     nb = _knn(forked.points, 16)[1]
     nb = np.hstack([np.arange(len(nb))[:, None], nb])
     rows = rng.choice(len(nb), 500, replace=False)
     assert np.array_equal(estimate_point_normals(forked.points, nb, rows=rows),
                           estimate_point_normals(forked.points, nb)[rows])
+
+
+def _shell(n, axes, seed):
+    u = np.random.default_rng(seed).standard_normal((n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    nrm = u / axes
+    return u * axes, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
+def test_orient_normals_does_not_cross_a_thin_gap():
+    """A flat closed shell 4 cm thick (the two faces ~5 sample spacings apart: an arm against the torso): the
+    spanning tree's edges across the gap leave the tangent planes and cost more, so the orientation stays on its
+    side; without that cost (Hoppe's plain |n_i . n_j|) it crosses and half the normals point inward."""
+    from o3dskin.geometry import _knn, estimate_point_normals, orient_normals
+
+    rng = np.random.default_rng(3)
+    p, true_n = _shell(8000, np.array([0.3, 0.3, 0.02]), 1)
+    p = p + rng.normal(0.0, 0.0005, p.shape)
+    nb = _knn(p, 16)[1]
+    n0 = estimate_point_normals(p, nb) * rng.choice([-1.0, 1.0], (len(p), 1))  # any signs
+    out = orient_normals(p, n0, nb[:, :10])
+    assert np.mean(np.einsum("ij,ij->i", out, true_n) > 0) > 0.97
+    plain = orient_normals(p, n0, nb[:, :10], off_plane=0.0)
+    assert np.mean(np.einsum("ij,ij->i", plain, true_n) > 0) < 0.9
+    assert np.array_equal(np.abs(out), np.abs(n0))  # signs changed only
+
+
+def test_orient_normals_turns_each_part_outward():
+    """Two separate spheres (no graph edge between them): each turned outward on its own."""
+    from o3dskin.geometry import _knn, estimate_point_normals, orient_normals
+
+    rng = np.random.default_rng(4)
+    a, b = sphere_cloud(3000, seed=1), sphere_cloud(2000, seed=2)
+    p = np.vstack([0.3 * a, 0.2 * b + [2.0, 0.0, 0.0]])
+    true_n = np.vstack([a, b])
+    nb = _knn(p, 16)[1]
+    n0 = estimate_point_normals(p, nb) * rng.choice([-1.0, 1.0], (len(p), 1))
+    out = orient_normals(p, n0, nb[:, :10])
+    ok = np.einsum("ij,ij->i", out, true_n) > 0
+    assert ok[:3000].mean() > 0.99 and ok[3000:].mean() > 0.99
