@@ -39,7 +39,8 @@ from scipy.spatial import cKDTree
 __all__ = [
     "GeometryError", "GeometryFileNotFoundError", "Shape", "load_geometry", "as_shape", "clean",
     "units_hint", "farthest_point_sample", "vertex_normals", "face_normals", "vertex_areas",
-    "mesh_components", "point_cloud_components", "estimate_point_normals", "median_spacing", "SUPPORTED_EXTENSIONS",
+    "mesh_components", "point_cloud_components", "estimate_point_normals", "orient_normals", "median_spacing",
+    "SUPPORTED_EXTENSIONS",
 ]
 
 MESH_EXTENSIONS = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
@@ -782,8 +783,17 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
 
     P = np.asarray(points, np.float64)
     N = np.asarray(normals, np.float64)
+    nb = np.asarray(neighbours)
     n = len(P)
-    nb = np.asarray(neighbours, np.int64)
+    if P.ndim != 2 or P.shape[1] != 3 or n == 0:
+        raise GeometryError(f"orient_normals: points must be a non-empty (n, 3) array, got shape {P.shape}")
+    if N.shape != P.shape:
+        raise GeometryError(f"orient_normals: normals must have the points' shape {P.shape}, got {N.shape}")
+    if nb.ndim != 2 or len(nb) != n or not np.issubdtype(nb.dtype, np.integer) or nb.size == 0 \
+            or nb.min() < 0 or nb.max() >= n:
+        raise GeometryError(f"orient_normals: neighbours must be an (n={n}, k) integer array of point indices, "
+                            f"got shape {nb.shape}, dtype {nb.dtype}")
+    nb = nb.astype(np.int64, copy=False)
     i = np.repeat(np.arange(n), nb.shape[1])
     j = nb.ravel()
     ok = i != j

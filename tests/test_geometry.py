@@ -508,3 +508,16 @@ def test_orient_normals_turns_each_part_outward():
     out = orient_normals(p, n0, nb[:, :10])
     ok = np.einsum("ij,ij->i", out, true_n) > 0
     assert ok[:3000].mean() > 0.99 and ok[3000:].mean() > 0.99
+
+
+def test_orient_normals_rejects_bad_input():
+    from o3dskin.geometry import orient_normals
+
+    p = sphere_cloud(50, seed=1)
+    nb = np.tile(np.arange(5), (50, 1))
+    with pytest.raises(GeometryError, match="normals must have"):
+        orient_normals(p, p[:10], nb)
+    with pytest.raises(GeometryError, match="neighbours must be"):
+        orient_normals(p, p, nb + 50)
+    with pytest.raises(GeometryError, match="points must be"):
+        orient_normals(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2), int))
