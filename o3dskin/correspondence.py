@@ -1168,17 +1168,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         ids = np.concatenate([nv + np.array([b for _, b in both], np.int64), td["tips"]])
         roles = np.concatenate([[keysS[a][0] for a, _ in both], np.arange(5)])
         tgt = np.vstack([_trimmed_centroids(RgS[iS], Ps), Ps[tipS[perm]]])
-        tip = np.arange(len(ids)) >= len(iS)  # the tips' own pairs (the rest: ring centroids)
         if lm is not None and len(lm):
             rep = max(1, len(ids) // (4 * len(lm)))
             ids = np.concatenate([ids, np.repeat(lm[:, 0], rep)])
             roles = np.concatenate([roles, np.full(rep * len(lm), -1)])
             tgt = np.vstack([tgt, np.repeat(P[lm[:, 1]], rep, axis=0)])
-            tip = np.concatenate([tip, np.zeros(rep * len(lm), bool)])
         dropped = [TIP_ROLES[q] for q in absent]
         if absent:
             keep = ~np.isin(roles, absent + [5])
-            ids, tgt, roles, tip = ids[keep], tgt[keep], roles[keep], tip[keep]
+            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
         Rw, trans, scale, dist = fit(r, ids, tgt)
         # a limb whose tip is not among the extremities (a hand fused with a thigh, a foot tucked under, a head
         # fused with the hands raised onto it): its rings cannot fit; drop that limb (and the torso rings, whose
@@ -1198,8 +1196,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if worst == 0:
                 # a head dropped keeps its tip: the top of the head (settled away from the feet) is sound where
                 # its rings are not (raised hands on the head shortcut them); without it a raised-arms cloud with
-                # exact normals ended with its arms on the head, or its legs crossed
-                keep |= (roles == 0) & tip
+                # exact normals ended with its arms on the head, or its legs crossed. (The tip's pair is the
+                # head's only one on a template vertex: its rings' are on virtual vertices, >= nv.)
+                keep |= (roles == 0) & (ids < nv)
             if TIP_ROLES[worst].startswith("hand"):
                 # the labelling with this hand's rings kept (and the limbs dropped so far dropped), for a second
                 # look: a raised or bent arm whose hand merely fits worse than the rest. Each dropped hand gets
@@ -1207,7 +1206,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 # left hand first, and keeping it also keeps the wrong tip
                 kept.append(dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=_limbs_down(skel, Rw, dropped), trans=trans,
                                  scale=scale, hand_kept=TIP_ROLES[worst]))
-            ids, tgt, roles, tip = ids[keep], tgt[keep], roles[keep], tip[keep]
+            ids, tgt, roles = ids[keep], tgt[keep], roles[keep]
             Rw, trans, scale, dist = fit(r, ids, tgt)
             dropped.append(TIP_ROLES[worst])
         # a hand that is no extremity touches the body — most often hanging at the thigh: start its arm down; a

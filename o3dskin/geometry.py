@@ -935,8 +935,9 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
         else:
             sub = _voxel_representatives(points, orient_max)
             Q = points[sub]
-            sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K)[1])
-            nb = _query_coherent(cKDTree(Q), points, 4)[1]
+            tq = cKDTree(Q)
+            sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1])
+            nb = _query_coherent(tq, points, 4)[1]
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
             # avoids copying the orientation from the opposite side of thin parts
             off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], sn[nb]))
