@@ -614,8 +614,9 @@ def _fps_exact(P: np.ndarray, k: int, start: int) -> np.ndarray:
     return idx
 
 
-def _voxel_representatives(P: np.ndarray, target: int) -> np.ndarray:
-    """Indices of ~>= target points, one per occupied voxel (the point nearest the voxel centre)."""
+def _voxel_keys(P: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """A voxel grid with ~>= ``target`` occupied voxels: (each point's voxel key, its integer cell, the grid's
+    origin, the voxel size)."""
     lo = P.min(0)
     ext = np.maximum(P.max(0) - lo, 1e-12)
     # surfaces: occupied voxels ~ h^-2; start from the box size and refine with the power law
@@ -637,6 +638,12 @@ def _voxel_representatives(P: np.ndarray, target: int) -> np.ndarray:
             keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
             if len(np.unique(keys)) >= target:
                 break
+    return keys, q, lo, h
+
+
+def _voxel_representatives(P: np.ndarray, target: int) -> np.ndarray:
+    """Indices of ~>= target points, one per occupied voxel (the point nearest the voxel centre)."""
+    keys, q, lo, h = _voxel_keys(P, target)
     centre = lo + (q + 0.5) * h
     dist = np.einsum("ij,ij->i", P - centre, P - centre)
     order = np.lexsort((np.arange(len(P)), dist, keys))
@@ -644,6 +651,15 @@ def _voxel_representatives(P: np.ndarray, target: int) -> np.ndarray:
     first = np.ones(len(ks), bool)
     first[1:] = ks[1:] != ks[:-1]
     return np.sort(order[first])
+
+
+def _voxel_centroids(P: np.ndarray, target: int) -> np.ndarray:
+    """(m, 3) centroids of the points of each of ~>= target occupied voxels (a dense cloud's noise averaged
+    out), in the order of their voxel keys."""
+    keys = _voxel_keys(P, target)[0]
+    _, inv, count = np.unique(keys, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    return np.stack([np.bincount(inv, weights=P[:, a], minlength=len(count)) for a in range(3)], 1) / count[:, None]
 
 
 def farthest_point_sample(points: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
@@ -919,12 +935,13 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             raise GeometryError("normals missing or invalid and estimate_normals=False")
         if n > dense_max:
             # a dense cloud's nearest points span a few millimetres, where the scanner's noise decides the
-            # tangent plane: the normals are estimated on a voxel sample of about dense_max / 2 points (the
-            # spacing of a 60k-point body) and every point takes its nearest sample point's
-            R = points[_voxel_representatives(points, dense_max // 2)]
+            # tangent plane: the normals are estimated on the centroids of about dense_max / 2 voxels (the
+            # spacing of a 60k-point body; each centroid averages the noise of the voxel's points) and every point
+            # takes its nearest centroid's
+            R = _voxel_centroids(points, dense_max // 2)
             nr = _point_cloud_normals(R, None, True, report, _knn(R, neighbours.shape[1])[1], orient_max, dense_max)
-            report["normals"] = (f"estimated on a voxel sample of {len(R)} points (PCA of {neighbours.shape[1] + 1} "
-                                 f"nearest), each point its nearest sample point's")
+            report["normals"] = (f"estimated on the centroids of {len(R)} voxels (PCA of {neighbours.shape[1] + 1} "
+                                 f"nearest), each point its nearest centroid's")
             return nr[_query_coherent(cKDTree(R), points, 1)[1]]
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
         # consistent orientation (Hoppe's minimum spanning tree, :func:`orient_normals`), on a voxel-grid

@@ -315,22 +315,34 @@ def test_large_point_cloud_normals_outward():
     assert np.mean(np.einsum("ij,ij->i", s.normals, true_n) > 0) > 0.995
 
 
-def test_dense_cloud_normals_from_a_voxel_sample():
+def test_dense_cloud_normals_from_voxel_centroids():
     """Above 120k points the 16 nearest span a few millimetres, where the noise decides the tangent plane: the
-    normals come from a voxel sample of ~60k points, each point taking its nearest sample point's."""
-    from o3dskin.geometry import _knn, estimate_point_normals
+    normals come from the centroids of ~60k voxels (each averaging its points' noise), each point taking its
+    nearest centroid's; better than from every point's own neighbours, and than from one point per voxel."""
+    from scipy.spatial import cKDTree
+
+    from o3dskin.geometry import _knn, _voxel_representatives, estimate_point_normals
 
     rng = np.random.default_rng(5)
     true_n = sphere_cloud(150_000, seed=5)
     p = 0.3 * true_n + rng.normal(0.0, 0.0015, true_n.shape)  # a 30 cm ball, 1.5 mm noise
     s = clean(p)
-    assert "voxel sample" in s.report["normals"]
-    angle = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", s.normals, true_n[s.index_map]), -1, 1)))
+    assert "centroids" in s.report["normals"]
+
+    def angles(n, signed=True):
+        c = np.einsum("ij,ij->i", n, true_n[s.index_map])
+        return np.degrees(np.arccos(np.clip(c if signed else np.abs(c), -1, 1)))
+
+    angle = angles(s.normals)
     direct = estimate_point_normals(s.points, _knn(s.points, 16)[1])
-    angle_direct = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", direct, true_n[s.index_map])), 0, 1)))
+    R = s.points[_voxel_representatives(s.points, 60_000)]
+    one = estimate_point_normals(R, _knn(R, 16)[1])[cKDTree(R).query(s.points)[1]]
     assert np.all(angle < 90.0)  # outward everywhere
-    # measured 3.6 against 6.0 degrees
-    assert np.median(angle) < 0.75 * np.median(angle_direct), (np.median(angle), np.median(angle_direct))
+    a_one, a_direct = angles(one, False), angles(direct, False)
+    # measured: median 3.1 / 3.6 / 6.0 degrees (centroids / one point per voxel / every point's own), beyond 10
+    # degrees 0.35% / 0.99% / 17.7%
+    assert np.median(angle) < np.median(a_one) < 0.75 * np.median(a_direct)
+    assert np.mean(angle > 10.0) < 0.5 * np.mean(a_one > 10.0), (np.mean(angle > 10.0), np.mean(a_one > 10.0))
 
 
 def test_coherent_queries_answer_like_the_tree():
