@@ -354,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "otherwise mapped vertex for vertex)")
     r.add_argument("--no-hand-search", dest="hand_search", action="store_false",
                    help="skip the search for better-turned hands (each registered hand tried turned about its "
-                        "wrist, kept turned where the target says so): ~0.3-0.6 s faster, hands and fingers "
+                        "wrist, kept turned where the target says so) and better-posed arms (an arm that leaves "
+                        "the target near its shoulder unexplained): ~0.3-0.6 s faster, hands and fingers "
                         "placed less well on scans")
     r.add_argument("--scale", type=float, default=None,
                    help="multiply the target's coordinates by this first: o3dskin works in metres (0.001 for a "

@@ -538,7 +538,10 @@ _HAND_SCORE_POINTS = (150, 200)  # hand vertices, target points per turn's rigid
 _HAND_RADIUS = 0.8
 _HAND_MARGIN = 0.01
 _HAND_POINTS = 1500
+_ARM_SEARCH = True
 _HAND_STEPS = ((0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True))
+_ARM_STEPS = ((0.06, 0.3, True), (0.04, 0.5, True), (0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True),
+              (0.015, 0.6, True))  # an arm's refit: from farther, the pose it starts from being rigid
 
 
 def _hand_grid() -> np.ndarray:
@@ -654,6 +657,186 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
         if j > 0 and _clear_gain(cands[j][0] - (e0 if e0.mean() > qs[0] else cands[0][0])):
             R_out[h["chain"]] = cands[j][1]
             changed.append(h["side"])
+    if changed:
+        posed_all, _, G = base.posed(R_out, fin["trans"])
+        out.update(Rw=R_out, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
+    return out, tuple(changed)
+
+
+_ARM_DIRS = 40  # directions of the upper arm and of the forearm tried (a Fibonacci sphere)
+_ARM_MAX_BEND = np.radians(150.0)  # the elbow's largest bend
+_ARM_SCORE_POINTS = (150, 300)  # arm vertices, orphaned target points per pose's rigid score
+_ARM_DOUBT = 0.025  # (x the target's diagonal) a registered arm's rigid score above which it is searched ...
+_ARM_GAIN = 0.7  # ... and the share of it the best rigid pose must be below for its refits to be tried
+_ARM_PROPOSALS = 3  # rigid poses refitted ...
+_ARM_APART = 25.0  # ... at least this far apart (degrees, the upper arm's or the forearm's direction)
+_ARM_POINTS = 2000  # target points near the shoulder each refit is fitted to ...
+_ARM_JUDGE_POINTS = 4000  # ... and judged (and the rigid poses scored) on
+
+
+def _sphere_dirs(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly on the sphere (Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = np.pi * (1.0 + 5 ** 0.5) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def _min_rotations(a: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) smallest rotations taking unit vector ``a`` (3,) or each of (m, 3) onto each row of ``B``."""
+    a = np.broadcast_to(a, B.shape)
+    v = np.cross(a, B)
+    c = np.einsum("ij,ij->i", a, B)
+    K = np.zeros((len(B), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K -= np.transpose(K, (0, 2, 1))
+    f = 1.0 / np.maximum(1.0 + c, 1e-6)
+    R = np.eye(3)[None] + K + np.einsum("nij,njk->nik", K, K) * f[:, None, None]
+    anti = c < -1.0 + 1e-6  # opposite: a half turn about any axis normal to a
+    if np.any(anti):
+        ax = np.cross(a[anti], np.where(np.abs(a[anti, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+        ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+        R[anti] = 2.0 * ax[:, :, None] * ax[:, None, :] - np.eye(3)[None]
+    return R
+
+
+def _segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(n, m) distances of points ``X`` (n, 3) to segments ``A[j]``-``B[j]`` ((m, 3) each)."""
+    d = B - A
+    L2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    t = np.clip(((X @ d.T) - np.einsum("ij,ij->i", A, d)[None]) / L2[None], 0.0, 1.0)  # (n, m)
+    Y = A[None] + t[:, :, None] * d[None]
+    return np.linalg.norm(X[:, None] - Y, axis=2)
+
+
+def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
+    """---- 7a. each arm posed afresh where the registered one leaves the target near its shoulder unexplained (a
+    hand on the head whose arm started hanging down): rigid poses of the upper arm and forearm (directions on a
+    sphere) scored against the orphaned target points, the best few refitted with only the arm free; returns the
+    registration (its embedding not yet redone) and the arms it moved."""
+    from .posing import bone_parts
+
+    parts = bone_parts(skel)
+    nv = base.ns
+    W = sp.csr_matrix(weights)
+    posed, joints, Rw = fin["posed"], fin["joints"], fin["Rw"]
+    diag = float(np.linalg.norm(P.max(0) - P.min(0)))
+    cap = 0.05 * diag
+    dirs = _sphere_dirs(_ARM_DIRS)
+    out, R_out, changed = dict(fin), Rw.copy(), []
+    jobs = []
+    for side in ("l", "r"):
+        arm = np.flatnonzero(parts == f"arm_{side}")
+        hand = np.flatnonzero(parts == f"hand_{side}")
+        if len(arm) < 2 or len(hand) == 0:
+            continue
+        up = int(arm[~np.isin(skel.parents[arm], arm)][0])
+        fore = [q for q in arm if skel.parents[q] == up]
+        hb = [q for q in hand if skel.parents[q] in arm]
+        if not fore or not hb:
+            continue
+        fore, hb = int(fore[0]), int(hb[0])
+        wu = np.asarray(W[:, [q for q in arm if q != fore and q not in skel.descendants(fore)]].sum(1)).ravel()
+        low = skel.descendants(fore)
+        wl = np.asarray(W[:, low].sum(1)).ravel()
+        tv = np.flatnonzero(wu + wl > 0.5)
+        if len(tv) < 50:
+            continue
+        S, E, H = joints[up], joints[fore], joints[hb]
+        reach = float(np.max(np.linalg.norm(posed[tv] - S, axis=1)))
+        near = np.flatnonzero(np.einsum("ij,ij->i", P - S, P - S) < (1.1 * reach) ** 2)
+        rng = np.random.default_rng(seed + 13)
+        # (capped scores and means: a few thousand of the target points near the shoulder are enough)
+        sub = near if len(near) <= _ARM_JUDGE_POINTS else np.sort(rng.choice(near, _ARM_JUDGE_POINTS, replace=False))
+        rest_v = np.setdiff1d(np.arange(nv), tv)
+        orphan = sub[cKDTree(posed[rest_v]).query(P[sub], workers=1)[0] > 0.02 * diag]
+        if len(orphan) < 20:
+            continue
+        A = tv[rng.choice(len(tv), min(_ARM_SCORE_POINTS[0], len(tv)), replace=False)]
+        O = P[orphan[rng.choice(len(orphan), min(_ARM_SCORE_POINTS[1], len(orphan)), replace=False)]]
+        lower = wl[A] > wu[A]
+        X = posed[A]
+        tree_n = cKDTree(P[sub])
+        F = posed[tv[np.argmax(np.linalg.norm(posed[tv] - E, axis=1))]]  # the fingertip
+        isl = wl[tv] > wu[tv]
+        r_u = float(np.median(_segment_distance(posed[tv[~isl]], S[None], E[None])[:, 0])) if np.any(~isl) else 0.0
+        r_l = float(np.median(_segment_distance(posed[tv[isl]], E[None], F[None])[:, 0])) if np.any(isl) else 0.0
+
+        def rigid_scores(Q1a, Q2):
+            """Each pose's (upper arm turned by ``Q1a`` about the shoulder, then the forearm by ``Q2`` about the
+            elbow) mean capped distances: the arm's vertices to the target, and the orphans to the arm (as two
+            capsules: upper arm, forearm to the fingertips)."""
+            E2 = S + np.einsum("pij,j->pi", Q1a, E - S)
+            X1 = S + np.einsum("pij,nj->pni", Q1a, X - S)  # (p, n, 3)
+            X2 = np.where(lower[None, :, None], E2[:, None] + np.einsum("pij,pnj->pni", Q2, X1 - E2[:, None]), X1)
+            dA = np.minimum(tree_n.query(X2.reshape(-1, 3), distance_upper_bound=cap, workers=1)[0], cap)
+            F2 = E2 + np.einsum("pij,pj->pi", Q2, np.einsum("pij,j->pi", Q1a, F - E))
+            dO = np.minimum(np.maximum(_segment_distance(O, np.broadcast_to(S, E2.shape), E2) - r_u, 0.0),
+                            np.maximum(_segment_distance(O, E2, F2) - r_l, 0.0))
+            return dA.reshape(len(X2), -1).mean(1) + np.minimum(dO, cap).mean(0)
+
+        score0 = float(rigid_scores(np.eye(3)[None], np.eye(3)[None])[0])
+        info[f"arm_{side}_rigid"] = [round(score0 / diag, 4)]
+        if score0 < _ARM_DOUBT * diag:  # the registered arm covers its target and lies on it
+            continue
+        du, df = (E - S) / np.linalg.norm(E - S), (H - E) / np.linalg.norm(H - E)
+        # every (upper, forearm) direction pair within the elbow's bend
+        ia, ib = np.nonzero(np.arccos(np.clip(dirs @ dirs.T, -1, 1)) <= _ARM_MAX_BEND)
+        Q1a = _min_rotations(du, dirs)[ia]
+        Q2 = _min_rotations(np.einsum("pij,j->pi", Q1a, df), dirs[ib])
+        score = rigid_scores(Q1a, Q2)
+        info[f"arm_{side}_rigid"].append(round(float(score.min()) / diag, 4))
+        if score.min() > _ARM_GAIN * score0:
+            continue
+        kept = []
+        for j in np.argsort(score, kind="stable"):
+            if len(kept) >= _ARM_PROPOSALS:
+                break
+            if all(np.degrees(np.arccos(np.clip(dirs[ia[j]] @ dirs[ia[k]], -1, 1))) > _ARM_APART
+                   or np.degrees(np.arccos(np.clip(dirs[ib[j]] @ dirs[ib[k]], -1, 1))) > _ARM_APART for k in kept):
+                kept.append(j)
+        chain = np.concatenate([arm, hand])
+        lam_bones = np.full(skel.n_bones, 1e6)
+        lam_bones[chain] = 1.0
+        sel = near if len(near) <= _ARM_POINTS else np.sort(rng.choice(near, _ARM_POINTS, replace=False))
+        for j in kept:
+            R = Rw.copy()
+            upper_chain = skel.descendants(up)
+            R[upper_chain] = Q1a[j] @ R[upper_chain]
+            R[low] = Q2[j] @ R[low]
+            jobs.append(dict(side=side, R=R, chain=chain, tv=tv, judge=sub, sel=sel, lam_bones=lam_bones))
+        # the registered arm refitted the same way: what a new pose must beat
+        jobs.append(dict(side=side, R=Rw.copy(), chain=chain, tv=tv, judge=sub, sel=sel, lam_bones=lam_bones,
+                         current=True))
+
+    def fit(job):
+        r = base.copy()
+        r.T, r.Tn = P[job["sel"]], nrm[job["sel"]]
+        r.tree_T = cKDTree(r.T)
+        r.tsel = job["tv"]
+        R, t2 = job["R"], fin["trans"]
+        for max_d, cmin, both in _ARM_STEPS:
+            R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both,
+                              lam_bones=job["lam_bones"], lam_trans=1e6)
+        return explained(r.posed(R, t2)[0][:nv], job["judge"])[0], R[job["chain"]]
+
+    if not jobs:
+        return out, ()
+    done = fork_map(fit, jobs, _WORKERS)
+    for side in ("l", "r"):
+        js = [(jb, d) for jb, d in zip(jobs, done) if jb["side"] == side]
+        if not js:
+            continue
+        base_q = [d[0] for jb, d in js if jb.get("current")][0]
+        e0 = explained(posed, js[0][0]["judge"])[0]
+        ref = e0 if e0.mean() > base_q.mean() else base_q
+        qs = [float(d[0].mean()) for jb, d in js]
+        info[f"arm_{side}_search"] = [round(float(e0.mean()), 4)] + [round(q, 4) for q in qs]
+        j = int(np.argmax(qs))
+        if not js[j][0].get("current") and _clear_gain(js[j][1][0] - ref):
+            R_out[js[j][0]["chain"]] = js[j][1][1]
+            changed.append(f"arm_{side}")
     if changed:
         posed_all, _, G = base.posed(R_out, fin["trans"])
         out.update(Rw=R_out, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
@@ -1057,7 +1240,11 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
     better (a hand that settled 30-50 degrees off, its fingers 8-16 cm from the truth). Better hands on clouds
     and remeshes (the benchmark's clouds: joints 15.3 / 55.0 -> 11.0 / 37.3 mm mean / max, map 0.72 -> 0.63 cm;
     remeshed joints 8.0 / 38.1 -> 4.5 / 24.3 mm), ~0.3-0.7 s more; off by default here, on in
-    :func:`o3dskin.rig.rig`.
+    :func:`o3dskin.rig.rig`. Before the hands, an arm that leaves the target near its shoulder unexplained (a
+    hand resting on the head whose arm was registered hanging down) is posed afresh: rigid poses of its upper
+    arm and forearm (directions on a sphere) scored against the target points no other part explains, the best
+    three refitted alone and kept where they explain the target near the shoulder better (``info["arms_moved"]``;
+    ~0.05 s where no arm is doubtful, ~1 s where one is searched).
     """
     from .basis import _blas_single_thread
 
@@ -1515,11 +1702,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
                      resample=False, threads=_WORKERS)
     info["t_post"] = time.perf_counter() - t0
+    moved = ()
+    if refine and hand_search and _ARM_SEARCH:
+        # ---- 7a. an arm that leaves the target near its shoulder unexplained posed afresh
+        fin, moved = _refit_arms(fin, reg.with_state(fin["state"]), P, nrm, skel, template.weights, explained,
+                                 info, seed)  # (no shape or scale changed either)
+        if moved:
+            info["arms_moved"] = ",".join(moved)
+    info["t_arms"] = time.perf_counter() - t0
     if refine and hand_search:
         # ---- 7. each hand turned about its wrist where the target near it says so
         fin, turned = _refit_hands(fin, reg.with_state(fin["state"]), P, nrm, skel, template.weights, explained,
                                    info, seed)  # (the hands' refits change no shape or scale)
-        if turned and not subset:  # the turned registration's embedding (below for a large target)
+        if (turned or moved) and not subset:  # the turned registration's embedding (below for a large target)
             fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     info["t_hands"] = time.perf_counter() - t0
     if subset:  # the choice's embedding of every target point

@@ -220,7 +220,8 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     ``shared_topology``: a mesh with the template's own vertices and triangles is mapped vertex for vertex
     (:func:`o3dskin.correspondence.correspond`); ``False``: the automatic map for it too. ``hand_search``
     (default on here, off in :func:`o3dskin.correspondence.correspond`): each registered hand tried turned about
-    its wrist and kept turned where the target says so (better hands and fingers on scans; ~0.3-0.6 s).
+    its wrist and kept turned where the target says so (better hands and fingers on scans; ~0.3-0.6 s), and
+    an arm that leaves the target near its shoulder unexplained posed afresh.
     ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
     registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`),
     or one whose head, arm or leg it explains poorly (``doubtful_parts``), raises an

@@ -640,3 +640,65 @@ def test_a_map_still_doubtful_after_three_opinions_gets_three_more(tpl):
     assert "second_opinion_2" in cor.info
     err = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1).mean()
     assert err < 0.01, err  # measured 0.40 cm (8.65 cm after one round)
+
+
+def test_arm_search_geometry_helpers():
+    """The arm search's pieces: directions spread over the whole sphere, the smallest rotations between
+    directions (the opposite one included), point-to-segment distances."""
+    from o3dskin.correspondence import _min_rotations, _segment_distance, _sphere_dirs
+
+    D = _sphere_dirs(40)
+    assert np.allclose(np.linalg.norm(D, axis=1), 1.0)
+    cos = D @ D.T
+    np.fill_diagonal(cos, -1.0)
+    assert np.degrees(np.arccos(cos.max(1))).min() > 20.0  # no two directions bunched ...
+    rng = np.random.default_rng(0)
+    probe = rng.normal(size=(500, 3))
+    probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+    assert np.degrees(np.arccos((probe @ D.T).max(1))).max() < 30.0  # ... and no direction far from them
+    a = np.array([0.0, -1.0, 0.0])
+    B = np.vstack([D, -a, a])
+    R = _min_rotations(a, B)
+    assert np.allclose(np.einsum("nij,j->ni", R, a), B, atol=1e-9)
+    assert np.allclose(np.einsum("nij,nkj->nik", R, R), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    # smallest: the axis normal to both directions (a vector normal to both stays put)
+    n = np.cross(a, D[:5])
+    assert np.allclose(np.einsum("nij,nj->ni", R[:5], n), n, atol=1e-9)
+    A0, B0 = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
+    X = rng.normal(size=(30, 3))
+    t = np.linspace(0.0, 1.0, 2001)
+    brute = np.array([[np.linalg.norm(x - (A0[j] + t[:, None] * (B0[j] - A0[j])), axis=1).min() for j in range(4)]
+                      for x in X])
+    assert np.allclose(_segment_distance(X, A0, B0), brute, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_arm_search_raises_an_arm_registered_hanging_down(tpl, monkeypatch):
+    """An action cloud whose right hand rests on the head (neither is a geodesic extremity: the registration
+    starts that arm hanging down and leaves it there): the arm search, run with the hand search, poses it afresh
+    and the right arm's points land near the truth; the search shared with a forked process gives the map it
+    gives in this process alone."""
+    import o3dskin.correspondence as corr
+    from o3dskin.posing import bone_parts
+
+    c = Generator(0).case(0, kind="cloud", style="action", n_points=60000)
+    sh = clean(as_shape(c.points, None))
+    gt = c.template_points[sh.index_map]
+    parts = bone_parts(tpl.skeleton)
+    w = np.asarray(tpl.weights[:, np.isin(parts, ("arm_r", "hand_r"))].sum(1)).ravel()
+    right_arm = w[cKDTree(tpl.vertices).query(gt)[1]] > 0.5
+    out = {}
+    for on in (False, True):
+        monkeypatch.setattr(corr, "_ARM_SEARCH", on)
+        cor = correspond(tpl, sh, seed=0, hand_search=True)
+        e = _err(cor, gt)
+        out[on] = (e[right_arm].mean(), e.mean(), cor)
+    assert "arms_moved" not in out[False][2].info and out[True][2].info.get("arms_moved") == "arm_r"
+    # measured: the right arm's points 50.5 -> 15.6 cm off (its hand still turned wrong), the whole map 5.81 -> 3.09 cm
+    assert out[True][0] < 0.4 * out[False][0], (out[False][0], out[True][0])
+    assert out[True][1] < 0.7 * out[False][1], (out[False][1], out[True][1])
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    here = correspond(tpl, sh, seed=0, hand_search=True)
+    assert here.info["arm_r_search"] == out[True][2].info["arm_r_search"]
+    assert np.array_equal(here.template_points, out[True][2].template_points)
