@@ -3,6 +3,7 @@
 
     python benchmarks/bench_correspondence.py [--n 12] [--seed 0]
     python benchmarks/bench_correspondence.py --million      # one 1M-point cloud: time and peak memory
+    python benchmarks/bench_correspondence.py --million --million-cases 6   # and five other bodies and poses
     python benchmarks/bench_correspondence.py --wide         # 36 more hard cases: other seeds, contact/action/walk
     python benchmarks/bench_correspondence.py --general      # same-topology targets through the automatic map too
     python benchmarks/bench_correspondence.py --sparse       # the main set's clouds with 3k and 8k points (sparse scans)
@@ -27,6 +28,7 @@ def main():
     ap.add_argument("--n", type=int, default=12, help="cases per kind")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--million", action="store_true", help="only time one 1M-point cloud (and its peak memory)")
+    ap.add_argument("--million-cases", type=int, default=1, help="with --million: this many 1M-point clouds")
     ap.add_argument("--wide", action="store_true",
                     help="36 other hard cases instead: seeds 0-5 (other cases than the main set's), self-contact clouds of 20k and 40k points, "
                          "action and walk clouds, remeshed self-contact and action")
@@ -43,7 +45,7 @@ def main():
     a = ap.parse_args()
     tpl = load_template()
     if a.million:
-        return million(tpl, a.seed)
+        return million(tpl, a.seed, a.million_cases)
     styles = ["apose", "relaxed", "raised", "action", "contact", "walk"]
     if a.wide:
         plan = [(seed, 10 * seed + j, kind, style, n, j) for seed in range(6) for j, (kind, style, n) in
@@ -113,23 +115,32 @@ def reference_time(tpl, ref) -> float:
     return min(ts)
 
 
-def million(tpl, seed: int) -> None:
+def million(tpl, seed: int, cases: int = 1) -> None:
+    """1M-point clouds: time, peak memory and error; the first is the action cloud timed in every session, the
+    next ``cases - 1`` the main set's next bodies and styles."""
     import resource
 
-    c = Generator(seed).case(0, kind="cloud", style="action", n_points=1_000_000)
+    styles = ["action", "relaxed", "raised", "action", "contact", "walk"]
     correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)  # template caches
-    t0 = time.perf_counter()
-    sh = clean(as_shape(c.points, None))
-    t1 = time.perf_counter()
-    cor = correspond(tpl, sh, seed=seed)
-    t2 = time.perf_counter()
-    e = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
-    # the forked helper's peak (the pages it shares with this process counted in both: an upper bound)
-    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2 ** 20
-    print(f"1M-point cloud ({sh.n_points} points after cleaning): clean {t1 - t0:.1f} s, correspond {t2 - t1:.1f} s, "
-          f"total {t2 - t0:.1f} s, mean error {e.mean() * 100:.2f} cm, peak memory {peak:.1f} GiB "
-          f"(+ at most {child:.1f} GiB in the forked helper)")
+    errs = []
+    for i in range(cases):
+        c = Generator(seed).case(i, kind="cloud", style=styles[i % len(styles)], n_points=1_000_000)
+        t0 = time.perf_counter()
+        sh = clean(as_shape(c.points, None))
+        t1 = time.perf_counter()
+        cor = correspond(tpl, sh, seed=seed)
+        t2 = time.perf_counter()
+        e = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1)
+        errs.append(e.mean())
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+        # the forked helper's peak (the pages it shares with this process counted in both: an upper bound)
+        child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2 ** 20
+        print(f"1M-point cloud {i} ({c.style}, {sh.n_points} points after cleaning): clean {t1 - t0:.1f} s, "
+              f"correspond {t2 - t1:.1f} s, total {t2 - t0:.1f} s, mean error {e.mean() * 100:.2f} cm, "
+              f"confidence {cor.info['mean_confidence']:.3f}, peak memory so far {peak:.1f} GiB "
+              f"(+ at most {child:.1f} GiB in the forked helper)", flush=True)
+    if cases > 1:
+        print(f"{cases} clouds: mean error {np.mean(errs) * 100:.2f} cm, median {np.median(errs) * 100:.2f} cm")
 
 
 if __name__ == "__main__":
