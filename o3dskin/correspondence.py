@@ -511,7 +511,10 @@ _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: i
 _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
 _SECOND_OPINIONS = 3
 _OPINION_ROUNDS = 2  # rounds of second opinions while the map stays doubtful
-_RELABEL_BELOW = 0.35  # mean confidence below which the tips are labelled afresh from an axes-only registration
+# mean confidence below which the tips are labelled afresh from an axes-only registration (every map of 108
+# dense benchmark targets was judged >= 0.70; a raised-arms scan whose left hand is lost in a hole and whose right
+# hand rests on the head, 0.55 at 57 cm off, is 8 cm off relabelled)
+_RELABEL_BELOW = 0.6
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
 _PROBE_POINTS = 200_000  # targets with more points: their looks' points drawn from this many ...

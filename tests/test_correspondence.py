@@ -702,3 +702,24 @@ def test_arm_search_raises_an_arm_registered_hanging_down(tpl, monkeypatch):
     here = correspond(tpl, sh, seed=0, hand_search=True)
     assert here.info["arm_r_search"] == out[True][2].info["arm_r_search"]
     assert np.array_equal(here.template_points, out[True][2].template_points)
+
+
+@pytest.mark.slow
+def test_a_poorly_explained_map_is_relabelled_from_the_axes(tpl, monkeypatch):
+    """A raised-arms cloud whose left hand is lost in a hole and whose right hand rests on the head: no labelling
+    of its tips explains more than ~55% of it (57 cm off); labelled afresh from the principal axes, the
+    torso, legs and head land right."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(0).case(2, kind="cloud", style="raised", n_points=1_000_000)
+    idx = np.sort(np.random.default_rng(1).choice(len(c.points), 60000, replace=False))
+    sh = clean(as_shape(c.points[idx]))
+    gt = c.template_points[idx][sh.index_map]
+    cor = correspond(tpl, sh, seed=0)
+    assert 0.35 < cor.info["relabelled"][0] < 0.6
+    monkeypatch.setattr(corr_mod, "_RELABEL_BELOW", 0.35)  # (the threshold before)
+    before = correspond(tpl, sh, seed=0)
+    assert "relabelled" not in before.info
+    # measured: 57.2 -> 8.2 cm (the arms still wrong)
+    assert _err(cor, gt).mean() < 0.25 * _err(before, gt).mean(), (_err(before, gt).mean(), _err(cor, gt).mean())
+    assert cor.info["mean_confidence"] > before.info["mean_confidence"] + 0.1
