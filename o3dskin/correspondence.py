@@ -1092,10 +1092,11 @@ def _limbs_down(skel, Rw: np.ndarray, dropped: list) -> np.ndarray:
     return Rw
 
 
-def _axis_starts(V: np.ndarray, P: np.ndarray, skel) -> list:
+def _axis_starts(V: np.ndarray, P: np.ndarray, skel, scale: float | None = None) -> list:
     """Registration starts of the template (rest vertices ``V``) on the target points ``P`` from their principal
     axes alone: long axes matched either way, then the body turned about it four ways; each as (world rotations,
-    translation, scale) for :class:`o3dskin.fitting.LBSRegistration`."""
+    translation, scale) for :class:`o3dskin.fitting.LBSRegistration`. ``scale``: the target's size relative to
+    the template's (default: the ratio of their spreads along the long axes, which a crouch shortens)."""
     from .fitting import world_from_relative
     from .skeleton import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -1107,7 +1108,7 @@ def _axis_starts(V: np.ndarray, P: np.ndarray, skel) -> list:
 
     mu_t, A_t, sd_t = axes(V)
     mu_s, A_s, sd_s = axes(P)
-    s0 = float(sd_s[0] / sd_t[0])
+    s0 = float(sd_s[0] / sd_t[0]) if scale is None else float(scale)
     j0 = skel.heads[0]
     out = []
     for up in (1.0, -1.0):
@@ -1677,7 +1678,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # ways, the best screened —, its tips then label the target's, and that labelling gets the full pipeline;
         # the best explained target wins
         starts = [dict(h=200 + i, perm=c["perm"], ids=np.zeros(0, np.int64), tgt=np.zeros((0, 3)), Rw=Rw0,
-                       trans=t0_, scale=s0) for i, (Rw0, t0_, s0) in enumerate(_axis_starts(V, P, skel))]
+                       trans=t0_, scale=s0) for i, (Rw0, t0_, s0) in
+                  enumerate(_axis_starts(V, P, skel, scale=rootAS / td["rootA"]))]
         scr = [x[1] for x in fork_map(screen_one, starts, _WORKERS)]
         x = starts[int(np.argmin(scr))]
         r3 = reg.copy()
