@@ -917,11 +917,13 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
 
 
 _ORIENT_K = 10  # neighbours per point in the orientation graph
+_NORMAL_K = 16  # neighbours (besides the point) of a tangent plane's PCA
+_DENSE_NORMALS = 120_000  # clouds with more points get their normals from voxel centroids
 
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
                          report: dict, neighbours: np.ndarray, orient_max: int = 12_000,
-                         dense_max: int = 120_000) -> np.ndarray:
+                         dense_max: int = _DENSE_NORMALS) -> np.ndarray:
     n = len(points)
     use_given = False
     if given is not None and estimate is not True:
@@ -939,10 +941,12 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             # spacing of a 60k-point body; each centroid averages the noise of the voxel's points) and every point
             # takes its nearest centroid's
             R = _voxel_centroids(points, dense_max // 2)
-            nr = _point_cloud_normals(R, None, True, report, _knn(R, neighbours.shape[1])[1], orient_max, dense_max)
-            report["normals"] = (f"estimated on the centroids of {len(R)} voxels (PCA of {neighbours.shape[1] + 1} "
+            nr = _point_cloud_normals(R, None, True, report, _knn(R, _NORMAL_K)[1], orient_max, dense_max)
+            report["normals"] = (f"estimated on the centroids of {len(R)} voxels (PCA of {_NORMAL_K + 1} "
                                  f"nearest), each point its nearest centroid's")
             return nr[_query_coherent(cKDTree(R), points, 1)[1]]
+        if neighbours.shape[1] < min(_NORMAL_K, n - 1):  # (a dense input thinned below dense_max by the cleaning)
+            neighbours = _knn(points, _NORMAL_K)[1]
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
         # consistent orientation (Hoppe's minimum spanning tree, :func:`orient_normals`), on a voxel-grid
         # subsample for large clouds; every point then follows a nearby sample point
@@ -1063,8 +1067,10 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
     if rel < 0:
         raise ValueError(f"clean: merge_tol must be >= 0, got {merge_tol}")
     # a point cloud's neighbours (itself and 16 more) serve the merge and, when nothing merges, the components
-    # and the tangent planes
-    knn_all = _query_coherent(cKDTree(P), P, 17) if not was_mesh and len(P) > 17 else None
+    # and the tangent planes; a dense cloud's tangent planes come from voxel centroids: 10 more are enough (1M
+    # points: ~1.3 s less)
+    kq = _NORMAL_K + 1 if len(P) <= _DENSE_NORMALS else 11
+    knn_all = _query_coherent(cKDTree(P), P, kq) if not was_mesh and len(P) > kq else None
     rep = _merge_duplicates(P, rel * diag, knn_all)
     # `pos` maps every current point to its slot in the working arrays
     uniq = np.flatnonzero(rep == np.arange(len(P)))
@@ -1113,7 +1119,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         unit = "area"
     else:
         # 10 for the components, 16 for the tangent planes
-        knn = (knn_all[0][:, 1:], knn_all[1][:, 1:]) if knn_all is not None and len(W) == len(P) else _knn(W, 16)
+        knn = (knn_all[0][:, 1:], knn_all[1][:, 1:]) if knn_all is not None and len(W) == len(P) else \
+            _knn(W, _NORMAL_K)
         ncomp, lab, radius = point_cloud_components(W, knn=knn)
         report["component_radius"] = radius
         size = np.bincount(lab, minlength=ncomp).astype(np.float64)
@@ -1207,7 +1214,7 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         nbr = new_of_slot[knn[1][kv]]
         nbr = np.where(nbr >= 0, nbr, np.arange(len(kv))[:, None])
         # 16 nearest points for the tangent planes
-        N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr[:, :16])
+        N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr[:, :_NORMAL_K])
     colors = s.colors[Worig[kv]] if s.colors is not None else None
 
     # -- compose with the incoming shape's own bookkeeping ---------------------------------------------
