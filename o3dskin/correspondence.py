@@ -541,7 +541,6 @@ _HAND_SCORE_POINTS = (150, 200)  # hand vertices, target points per turn's rigid
 _HAND_RADIUS = 0.8
 _HAND_MARGIN = 0.01
 _HAND_POINTS = 1500
-_ARM_SEARCH = True
 _HAND_STEPS = ((0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True), (0.015, 0.6, True))
 _ARM_STEPS = ((0.06, 0.3, True), (0.04, 0.5, True), (0.03, 0.5, True), (0.02, 0.6, True), (0.015, 0.6, True),
               (0.015, 0.6, True))  # an arm's refit: from farther, the pose it starts from being rigid
@@ -666,6 +665,7 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     return out, tuple(changed)
 
 
+_ARM_SEARCH = True  # the arm search runs with the hand search (the tests switch it off to see what it changes)
 _ARM_DIRS = 40  # directions of the upper arm and of the forearm tried (a Fibonacci sphere)
 _ARM_MAX_BEND = np.radians(150.0)  # the elbow's largest bend
 _ARM_SCORE_POINTS = (150, 300)  # arm vertices, orphaned target points per pose's rigid score
