@@ -51,6 +51,10 @@ RELIABLE_CONFIDENCE = 0.6
 # right one at 0.50; the second look at each dropped hand has since fixed one of the two); the reliable real characters' heads score 0.48-0.49 (stylised hair: mapped right). Hands
 # are not judged: fingers explain less even where they are mapped right
 DOUBTFUL_PART_CONFIDENCE = 0.45
+# the arm search's rigid score (x the target's diagonal) of a registered arm above which it is reported doubtful:
+# of 84 remeshes and clouds mapped with the hand search 6 arms scored above it, 5 of them 10-45 cm off where
+# their part confidence (>= 0.52) named none (the sixth, 1 cm off, has its hand 5 cm off); none of the others
+DOUBTFUL_ARM_POSE = 0.035
 JUDGED_PARTS = ("head", "arm_l", "arm_r", "leg_l", "leg_r")
 _PART_NAMES = {"head": "the head", "arm_l": "the left arm", "arm_r": "the right arm", "leg_l": "the left leg",
                "leg_r": "the right leg", "hand_l": "the left hand", "hand_r": "the right hand", "torso": "the torso"}
@@ -361,20 +365,36 @@ class Correspondence:
         part = bone_parts(self._template.skeleton)[np.asarray(W.argmax(1)).ravel()[self.p2p]]
         return {p: float(self.confidence[part == p].mean()) for p in _PART_NAMES if np.any(part == p)}
 
-    @staticmethod
-    def _doubtful(pc: dict) -> list:
-        return [p for p in JUDGED_PARTS if p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE]
+    def _posed_doubts(self) -> list:
+        """The arms the arm search scored (``hand_search``) whose registered pose leaves the target near them
+        unexplained (rigid score above :data:`DOUBTFUL_ARM_POSE` x the target's diagonal) and that it did not
+        move."""
+        moved = str(self.info.get("arms_moved", "")).split(",")
+        return [f"arm_{s}" for s in ("l", "r") if f"arm_{s}" not in moved
+                and (self.info.get(f"arm_{s}_rigid") or [0.0])[0] > DOUBTFUL_ARM_POSE]
+
+    def _doubtful(self, pc: dict) -> list:
+        posed = self._posed_doubts()
+        return [p for p in JUDGED_PARTS if (p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE) or p in posed]
 
     @property
     def doubtful_parts(self) -> list:
-        """The head, arms and legs whose :attr:`part_confidence` is below :data:`DOUBTFUL_PART_CONFIDENCE`:
-        most often a limb labelled wrong, even where the whole map is :attr:`reliable`."""
+        """The head, arms and legs whose :attr:`part_confidence` is below :data:`DOUBTFUL_PART_CONFIDENCE`, and
+        (after the hand search) the arms whose registered pose leaves the target near them unexplained: most often
+        a limb labelled or placed wrong, even where the whole map is :attr:`reliable`."""
         return self._doubtful(self.part_confidence)
 
     def describe_doubts(self) -> str:
         """The :attr:`doubtful_parts` in words, with their confidences ('' if none)."""
         pc = self.part_confidence
-        return ", ".join(f"{_PART_NAMES[p]} ({pc[p]:.2f})" for p in self._doubtful(pc))
+        posed = self._posed_doubts()
+
+        def why(p):
+            low = p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE
+            return (f"{pc[p]:.2f}" if low or p not in posed else f"confidence {pc[p]:.2f}, its pose leaves the "
+                    f"target near it unexplained")
+
+        return ", ".join(f"{_PART_NAMES[p]} ({why(p)})" for p in self._doubtful(pc))
 
     @property
     def basis_template(self):

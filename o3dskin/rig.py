@@ -264,7 +264,8 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     elif doubts:
         warnings.warn(UnreliableCorrespondenceWarning(
             f"part of the automatic correspondence looks unreliable: {doubts} (confidence < "
-            f"{DOUBTFUL_PART_CONFIDENCE}) may be labelled or placed wrong; {advice}"), stacklevel=2)
+            f"{DOUBTFUL_PART_CONFIDENCE}, or a pose that fits poorly) may be labelled or placed wrong; {advice}"),
+            stacklevel=2)
     step(2)
     # the weights are needed only to un-pose: they are transferred on a second thread while the skeleton and
     # rest pose are solved (numpy, SciPy and the KD-trees release the GIL; BLAS kept to one thread each)

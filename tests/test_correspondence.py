@@ -723,3 +723,35 @@ def test_a_poorly_explained_map_is_relabelled_from_the_axes(tpl, monkeypatch):
     # measured: 57.2 -> 8.2 cm (the arms still wrong)
     assert _err(cor, gt).mean() < 0.25 * _err(before, gt).mean(), (_err(before, gt).mean(), _err(cor, gt).mean())
     assert cor.info["mean_confidence"] > before.info["mean_confidence"] + 0.1
+
+
+def test_an_arm_whose_pose_fits_poorly_is_doubtful(tpl):
+    """An arm the arm search scored above DOUBTFUL_ARM_POSE and did not move is named doubtful, whatever its
+    part confidence; one it moved, or one scored below, is not."""
+    from o3dskin.correspondence import DOUBTFUL_ARM_POSE
+
+    cor = correspond(tpl, clean(as_shape(tpl.vertices, tpl.faces)), shared_topology=False)
+    assert cor.doubtful_parts == []
+    cor.info["arm_l_rigid"] = [DOUBTFUL_ARM_POSE + 0.01, 0.02]
+    cor.info["arm_r_rigid"] = [DOUBTFUL_ARM_POSE - 0.01]
+    assert cor.doubtful_parts == ["arm_l"]
+    assert cor.describe_doubts().startswith("the left arm (confidence 0.") and "pose" in cor.describe_doubts()
+    cor.info["arms_moved"] = "arm_l"
+    assert cor.doubtful_parts == []
+
+
+@pytest.mark.slow
+def test_a_wrong_arm_of_a_reliable_map_is_named(tpl):
+    """A 20k-point contact cloud whose left arm is registered wrong (its hand 43 cm off) in a map judged reliable,
+    every part confidence above the doubtful level: the arm search's rigid score names the arm."""
+    from o3dskin.posing import bone_parts
+
+    c = Generator(1).case(10, kind="cloud", style="contact", n_points=20000)
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=0, hand_search=True)
+    assert cor.reliable and min(cor.part_confidence[p] for p in ("arm_l", "arm_r")) > 0.45
+    assert "arm_l" in cor.doubtful_parts
+    gt = c.template_points[sh.index_map]
+    parts = bone_parts(tpl.skeleton)
+    arm_l = parts[np.asarray(tpl.weights.argmax(1)).ravel()[cKDTree(tpl.vertices).query(gt)[1]]] == "arm_l"
+    assert _err(cor, gt)[arm_l].mean() > 0.1  # measured 0.19 m (its hand 0.43, the right arm, also named, 0.09)
