@@ -52,8 +52,9 @@ RELIABLE_CONFIDENCE = 0.6
 # are not judged: fingers explain less even where they are mapped right
 DOUBTFUL_PART_CONFIDENCE = 0.45
 # the arm search's rigid score (x the target's diagonal) of a registered arm above which it is reported doubtful:
-# of 84 remeshes and clouds mapped with the hand search 6 arms scored above it, 5 of them 10-45 cm off where
-# their part confidence (>= 0.52) named none (the sixth, 1 cm off, has its hand 5 cm off); none of the others
+# of 84 remeshes and clouds mapped with the hand search 6 arms scored above it, 5 of them (or their hands) 9-57 cm
+# off where their part confidence (>= 0.48) named none (the sixth, 1 cm off, has its hand 5 cm off); none of the
+# other arms did
 DOUBTFUL_ARM_POSE = 0.035
 JUDGED_PARTS = ("head", "arm_l", "arm_r", "leg_l", "leg_r")
 _PART_NAMES = {"head": "the head", "arm_l": "the left arm", "arm_r": "the right arm", "leg_l": "the left leg",
