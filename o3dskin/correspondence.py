@@ -611,6 +611,21 @@ def _clear_gain(d: np.ndarray) -> bool:
     return bool(len(d) and d.mean() > max(_HAND_MARGIN, 2.0 * d.std() / np.sqrt(len(d))))
 
 
+def _refit_limb(base, T, Tn, tv, Rw, trans, lam_bones, steps):
+    """A copy of registration ``base`` fitted to target points ``T`` (normals ``Tn``) and template vertices ``tv``
+    only, the bones whose ``lam_bones`` is large and the translation held still, over ``steps`` ((max distance,
+    min cosine, both ways) each); returns (world rotations, posed points)."""
+    r = base.copy()
+    r.T, r.Tn = T, Tn
+    r.tree_T = cKDTree(T)
+    r.tsel = tv
+    R, t2 = Rw, trans
+    for max_d, cmin, both in steps:
+        R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
+                          lam_trans=1e6)
+    return R, r.posed(R, t2)[0]
+
+
 def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     """---- 7. the hands' search on the finished registration ``fin`` (its registration ``base``); returns the
     registration (its embedding not yet redone) and the hands it turned."""
@@ -656,15 +671,9 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
         h, Q = job
         R = Rw.copy()
         R[h["chain"]] = Q @ R[h["chain"]]  # the hand turned about its wrist
-        r = base.copy()
-        r.T, r.Tn = P[h["sel"]], nrm[h["sel"]]
-        r.tree_T = cKDTree(r.T)
-        r.tsel = h["tv"]
-        t2 = fin["trans"]
-        for max_d, cmin, both in _HAND_STEPS:
-            R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both,
-                              lam_bones=h["lam_bones"], lam_trans=1e6)
-        return explained(r.posed(R, t2)[0][:nv], h["local"])[0], R[h["chain"]]
+        R, posed_h = _refit_limb(base, P[h["sel"]], nrm[h["sel"]], h["tv"], R, fin["trans"], h["lam_bones"],
+                                 _HAND_STEPS)
+        return explained(posed_h[:nv], h["local"])[0], R[h["chain"]]
 
     turns = fork_map(propose, hands, _WORKERS)
     hands, turns = [h for h, hq in zip(hands, turns) if hq], [hq for hq in turns if hq]  # (nothing to try)
@@ -707,24 +716,6 @@ def _sphere_dirs(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
 
 
-def _min_rotations(a: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(m, 3, 3) smallest rotations taking unit vector ``a`` (3,) or each of (m, 3) onto each row of ``B``."""
-    a = np.broadcast_to(a, B.shape)
-    v = np.cross(a, B)
-    c = np.einsum("ij,ij->i", a, B)
-    K = np.zeros((len(B), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    K -= np.transpose(K, (0, 2, 1))
-    f = 1.0 / np.maximum(1.0 + c, 1e-6)
-    R = np.eye(3)[None] + K + np.einsum("nij,njk->nik", K, K) * f[:, None, None]
-    anti = c < -1.0 + 1e-6  # opposite: a half turn about any axis normal to a
-    if np.any(anti):
-        ax = np.cross(a[anti], np.where(np.abs(a[anti, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
-        ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-        R[anti] = 2.0 * ax[:, :, None] * ax[:, None, :] - np.eye(3)[None]
-    return R
-
-
 def _segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """(n, m) distances of points ``X`` (n, 3) to segments ``A[j]``-``B[j]`` ((m, 3) each)."""
     d = B - A
@@ -739,6 +730,7 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
     hand on the head whose arm started hanging down): rigid poses of the upper arm and forearm (directions on a
     sphere) scored against the orphaned target points, the best few refitted with only the arm free; returns the
     registration (its embedding not yet redone) and the arms it moved."""
+    from .fitting import minimal_rotations
     from .posing import bone_parts
 
     parts = bone_parts(skel)
@@ -761,8 +753,8 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
         if not fore or not hb:
             continue
         fore, hb = int(fore[0]), int(hb[0])
-        wu = np.asarray(W[:, [q for q in arm if q != fore and q not in skel.descendants(fore)]].sum(1)).ravel()
-        low = skel.descendants(fore)
+        low = skel.descendants(fore)  # the forearm and the hand
+        wu = np.asarray(W[:, np.setdiff1d(arm, low)].sum(1)).ravel()
         wl = np.asarray(W[:, low].sum(1)).ravel()
         tv = np.flatnonzero(wu + wl > 0.5)
         if len(tv) < 50:
@@ -807,8 +799,8 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
         du, df = (E - S) / np.linalg.norm(E - S), (H - E) / np.linalg.norm(H - E)
         # every (upper, forearm) direction pair within the elbow's bend
         ia, ib = np.nonzero(np.arccos(np.clip(dirs @ dirs.T, -1, 1)) <= _ARM_MAX_BEND)
-        Q1a = _min_rotations(du, dirs)[ia]
-        Q2 = _min_rotations(np.einsum("pij,j->pi", Q1a, df), dirs[ib])
+        Q1a = minimal_rotations(du, dirs)[ia]
+        Q2 = minimal_rotations(np.einsum("pij,j->pi", Q1a, df), dirs[ib])
         score = rigid_scores(Q1a, Q2)
         info[f"arm_{side}_rigid"].append(round(float(score.min()) / diag, 4))
         if score.min() > _ARM_GAIN * score0:
@@ -824,10 +816,10 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
         lam_bones = np.full(skel.n_bones, 1e6)
         lam_bones[chain] = 1.0
         sel = near if len(near) <= _ARM_POINTS else np.sort(rng.choice(near, _ARM_POINTS, replace=False))
+        whole = skel.descendants(up)  # the upper arm and everything below it
         for j in kept:
             R = Rw.copy()
-            upper_chain = skel.descendants(up)
-            R[upper_chain] = Q1a[j] @ R[upper_chain]
+            R[whole] = Q1a[j] @ R[whole]
             R[low] = Q2[j] @ R[low]
             jobs.append(dict(side=side, R=R, chain=chain, tv=tv, judge=sub, sel=sel, lam_bones=lam_bones))
         # the registered arm refitted the same way: what a new pose must beat
@@ -835,15 +827,9 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
                          current=True))
 
     def fit(job):
-        r = base.copy()
-        r.T, r.Tn = P[job["sel"]], nrm[job["sel"]]
-        r.tree_T = cKDTree(r.T)
-        r.tsel = job["tv"]
-        R, t2 = job["R"], fin["trans"]
-        for max_d, cmin, both in _ARM_STEPS:
-            R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both,
-                              lam_bones=job["lam_bones"], lam_trans=1e6)
-        return explained(r.posed(R, t2)[0][:nv], job["judge"])[0], R[job["chain"]]
+        R, posed_a = _refit_limb(base, P[job["sel"]], nrm[job["sel"]], job["tv"], job["R"], fin["trans"],
+                                 job["lam_bones"], _ARM_STEPS)
+        return explained(posed_a[:nv], job["judge"])[0], R[job["chain"]]
 
     if not jobs:
         return out, ()

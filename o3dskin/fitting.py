@@ -68,6 +68,25 @@ def minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return axis_angle_to_matrix(axis / s * np.arctan2(s, c))
 
 
+def minimal_rotations(a: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) smallest rotations taking unit vector ``a`` (3,), or each row of an (m, 3) ``a``, onto each row of
+    the unit vectors ``B`` (m, 3): :func:`minimal_rotation` for many at once (Rodrigues' formula)."""
+    a = np.broadcast_to(a, B.shape)
+    v = np.cross(a, B)
+    c = np.einsum("ij,ij->i", a, B)
+    K = np.zeros((len(B), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K -= np.transpose(K, (0, 2, 1))
+    f = 1.0 / np.maximum(1.0 + c, 1e-6)
+    R = np.eye(3)[None] + K + np.einsum("nij,njk->nik", K, K) * f[:, None, None]
+    anti = c < -1.0 + 1e-6  # opposite: a half turn about any axis normal to a
+    if np.any(anti):
+        ax = np.cross(a[anti], np.where(np.abs(a[anti, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+        ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+        R[anti] = 2.0 * ax[:, :, None] * ax[:, None, :] - np.eye(3)[None]
+    return R
+
+
 def relative_from_world(parents: np.ndarray, Rw: np.ndarray) -> np.ndarray:
     rel = np.empty_like(Rw)
     rel[0] = Rw[0]

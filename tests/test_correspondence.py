@@ -645,7 +645,8 @@ def test_a_map_still_doubtful_after_three_opinions_gets_three_more(tpl):
 def test_arm_search_geometry_helpers():
     """The arm search's pieces: directions spread over the whole sphere, the smallest rotations between
     directions (the opposite one included), point-to-segment distances."""
-    from o3dskin.correspondence import _min_rotations, _segment_distance, _sphere_dirs
+    from o3dskin.correspondence import _segment_distance, _sphere_dirs
+    from o3dskin.fitting import minimal_rotation, minimal_rotations
 
     D = _sphere_dirs(40)
     assert np.allclose(np.linalg.norm(D, axis=1), 1.0)
@@ -658,7 +659,8 @@ def test_arm_search_geometry_helpers():
     assert np.degrees(np.arccos((probe @ D.T).max(1))).max() < 30.0  # ... and no direction far from them
     a = np.array([0.0, -1.0, 0.0])
     B = np.vstack([D, -a, a])
-    R = _min_rotations(a, B)
+    R = minimal_rotations(a, B)
+    assert np.allclose(R[:5], [minimal_rotation(a, b) for b in B[:5]], atol=1e-9)  # the single one's rotations
     assert np.allclose(np.einsum("nij,j->ni", R, a), B, atol=1e-9)
     assert np.allclose(np.einsum("nij,nkj->nik", R, R), np.eye(3), atol=1e-9)
     assert np.allclose(np.linalg.det(R), 1.0)
