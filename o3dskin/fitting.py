@@ -206,6 +206,24 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+def _bone_groups(S: np.ndarray, parents: np.ndarray, dense_share: float = 0.3):
+    """(bones that move most of the points, [(bones of one limb, the points they move), ...]) for block-sparse
+    normal equations: ``S`` (n, B) subtree weights. A bone moving fewer than ``dense_share`` of the points joins
+    the limb of its highest such ancestor (its subtree moves a subset of its points)."""
+    moving = S > 0
+    share = moving.mean(0)
+    sparse = share < dense_share
+    B = len(parents)
+    top = np.arange(B)
+    for b in range(B):  # parents come first (a skeleton's bone order)
+        p = parents[b]
+        if sparse[b] and p >= 0 and sparse[p]:
+            top[b] = top[p]
+    dense = np.flatnonzero(~sparse)
+    groups = [(np.flatnonzero(sparse & (top == t)), moving[:, top == t].any(1)) for t in np.unique(top[sparse])]
+    return dense, groups
+
+
 class LBSRegistration:
     """Gauss-Newton registration of a posed (and optionally deformed) template to target points.
 
@@ -239,10 +257,15 @@ class LBSRegistration:
         self.skel = skeleton
         self.S = (self.W @ descendant_matrix(skeleton.parents)).tocsr()  # (n, B) subtree weights
         self._Sd = self.S.toarray()  # ... dense: every step gathers rows of it
+        self._groups = _bone_groups(self._Sd, skeleton.parents)
         self.target_all = np.asarray(target, float)
         self.target_normals_all = np.asarray(target_normals, float)
         self._sample(max_points, seed)
-        self._vf = None  # vertex x face incidence, for normals (built on first use)
+        nF = len(self.F)
+        # vertex x face incidence and the faces' corners as contiguous columns, for normals (every step)
+        self._vf = sp.csr_matrix((np.ones(3 * nF), (self.F.T.ravel(), np.tile(np.arange(nF), 3))),
+                                 shape=(len(self.V), nF))
+        self._corners = tuple(np.ascontiguousarray(self.F[:, i]) for i in range(3))
         self._rest_key = None  # (basis, coefficients, rest vertices) of the last rest shape built
         self.Phi = shape_basis
         self.evals = shape_evals
@@ -369,11 +392,9 @@ class LBSRegistration:
 
     def vertex_normals(self, P: np.ndarray, F: np.ndarray) -> np.ndarray:
         """Area-weighted vertex normals of the posed surface (``F`` must be this registration's faces)."""
-        if self._vf is None:
-            nF = len(self.F)
-            self._vf = sp.csr_matrix((np.ones(3 * nF), (self.F.T.ravel(), np.tile(np.arange(nF), 3))),
-                                     shape=(len(self.V), nF))
-        fn = _cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+        f0, f1, f2 = self._corners
+        p0 = np.take(P, f0, axis=0)  # (np.take: several times faster than fancy indexing here)
+        fn = _cross(np.take(P, f1, axis=0) - p0, np.take(P, f2, axis=0) - p0)
         vn = self._vf @ fn
         return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
@@ -512,24 +533,39 @@ class LBSRegistration:
     def _normal_equations(self, per_pair, M, Rw, heads, use_free, use_morph, solve_scale):
         """(J^T J, J^T r) of the pairs ``per_pair`` = (template vertex, its row of the posed arrays ``M``, posed
         point, target normal, sqrt weight, residual); columns: bone rotations, translation, free-form shape, morph
-        coefficients, scale."""
+        coefficients, scale.
+
+        Block-sparse: a bone's rotation moves only the points its subtree weighs, so the rotations of each limb's
+        bones (:func:`_bone_groups`: a hand's fingers, an arm, a leg) get their products from that limb's pairs
+        only; the bones that move most of the body and the other unknowns from all pairs. The same sums as the
+        dense product (the products left out are of zeros), at ~40% of its cost on a human rig."""
         vi, li, Pv, nn, sw, r = per_pair
         m = len(vi)
         B = self.skel.n_bones
         s = self.scale
-        Sw = self._Sd[vi] * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
-        # rotation of bone b: d(p . n)/d omega_b = S_ib (p_i - h_b) x n_i = S_ib (p_i x n_i - h_b x n_i), with
-        # h_b x n_i = n_i K_b (K_b the transposed cross-product matrix of h_b): one matrix product for all
-        K = np.zeros((3, B, 3))
-        K[0, :, 1], K[0, :, 2] = heads[:, 2], -heads[:, 1]
-        K[1, :, 0], K[1, :, 2] = -heads[:, 2], heads[:, 0]
-        K[2, :, 0], K[2, :, 1] = heads[:, 1], -heads[:, 0]
-        Jrot = (nn @ K.reshape(3, 3 * B)).reshape(m, B, 3)
-        np.subtract(_cross(Pv, nn)[:, None, :], Jrot, out=Jrot)
-        Jrot *= Sw[:, :, None]
-        cols = [Jrot.reshape(m, 3 * B), (s * sw)[:, None] * nn]
+        Sw = np.take(self._Sd, vi, axis=0) * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
+        cxn = _cross(Pv, nn)
+        dense_bones, groups = self._groups
+
+        def jrot(rows, bones):
+            """Rotation columns of ``bones`` on pairs ``rows`` (None: all): d(p . n)/d omega_b = S_ib (p_i - h_b)
+            x n_i = S_ib (p_i x n_i - h_b x n_i), with h_b x n_i = n_i K_b (K_b the transposed cross-product
+            matrix of h_b): one matrix product for all."""
+            h = heads[bones]
+            nb = len(bones)
+            K = np.zeros((3, nb, 3))
+            K[0, :, 1], K[0, :, 2] = h[:, 2], -h[:, 1]
+            K[1, :, 0], K[1, :, 2] = -h[:, 2], h[:, 0]
+            K[2, :, 0], K[2, :, 1] = h[:, 1], -h[:, 0]
+            n_r, c_r, S_r = (nn, cxn, Sw) if rows is None else (nn[rows], cxn[rows], Sw[rows])
+            J = (n_r @ K.reshape(3, 3 * nb)).reshape(len(n_r), nb, 3)
+            np.subtract(c_r[:, None, :], J, out=J)
+            J *= S_r[:, bones, None]
+            return J.reshape(len(n_r), 3 * nb)
+
+        cols = [jrot(None, dense_bones), (s * sw)[:, None] * nn]
         if use_free or use_morph:
-            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", M[li, :, :3], nn)  # (m, 3) = s R^T n (weighted)
+            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", np.take(M, li, axis=0)[:, :, :3], nn)  # s R^T n
             uS = None
             if use_morph or self.JPhi is not None:
                 # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
@@ -538,19 +574,50 @@ class LBSRegistration:
                 uS = (nn @ (s * np.transpose(Rp - Rw, (1, 2, 0))).reshape(3, 3 * B)).reshape(m, 3, B)
                 uS *= Sw[:, None, :]
         if use_free:
-            Jc = a[:, :, None] * self.Phi[vi][:, None, :]  # (m, 3, k): the vertex's own displacement
+            Jc = a[:, :, None] * np.take(self.Phi, vi, axis=0)[:, None, :]  # (m, 3, k): the vertex's own displacement
             if self.JPhi is not None:
                 Jc += (uS.reshape(3 * m, B) @ self.JPhi).reshape(m, 3, -1)  # ... and the joints'
             cols.append(Jc.reshape(m, -1))  # order (axis, k)
         if use_morph:
-            Jm = np.einsum("ma,mak->mk", a, self.Bm[vi])  # (m, M): the vertex's own displacement ...
+            Jm = np.einsum("ma,mak->mk", a, np.take(self.Bm, vi, axis=0))  # (m, M): the vertex's own displacement ...
             cols.append(Jm + uS.reshape(m, -1) @ self._BmJ_cb)  # ... and the joints'
         if solve_scale:
             cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
-        Jw = np.hstack(cols)  # the Jacobian, each row times its pair's sqrt weight
-        A = Jw.T @ Jw
-        g = Jw.T @ (r * sw)
-        return A, g
+        Jd = np.hstack(cols)  # the dense columns, each row times its pair's sqrt weight
+        rs = r * sw
+        # assembled in the order (dense columns, each limb's rotations), put in the columns' order at the end
+        blocks = [(rows, jrot(rows, bones), bones) for bones, mask in groups
+                  if len(rows := np.flatnonzero(mask[vi]))]
+        ends = np.cumsum([Jd.shape[1]] + [Jg.shape[1] for _, Jg, _ in blocks])
+        A = np.empty((ends[-1], ends[-1]))
+        g = np.empty(ends[-1])
+        nd = Jd.shape[1]
+        A[:nd, :nd] = Jd.T @ Jd
+        g[:nd] = Jd.T @ rs
+        for i, (rows, Jg, _) in enumerate(blocks):
+            a0, a1 = ends[i], ends[i + 1]
+            A[a0:a1, :nd] = Jg.T @ Jd[rows]
+            A[:nd, a0:a1] = A[a0:a1, :nd].T
+            A[a0:a1, a0:a1] = Jg.T @ Jg
+            g[a0:a1] = Jg.T @ rs[rows]
+            for j in range(i):  # limbs that share pairs (both legs' near the crotch)
+                rows2, Jg2, _ = blocks[j]
+                both, ia, ib = np.intersect1d(rows, rows2, assume_unique=True, return_indices=True)
+                b0, b1 = ends[j], ends[j + 1]
+                A[a0:a1, b0:b1] = Jg[ia].T @ Jg2[ib] if len(both) else 0.0
+                A[b0:b1, a0:a1] = A[a0:a1, b0:b1].T
+        # the columns' places: each bone's rotation at 3 b, then translation, shape, morph, scale
+        place = np.concatenate([(3 * dense_bones[:, None] + np.arange(3)).ravel(),
+                                np.arange(3 * B, 3 * B + nd - 3 * len(dense_bones))]
+                               + [(3 * bones[:, None] + np.arange(3)).ravel() for _, _, bones in blocks])
+        if len(place) < 3 * B + nd - 3 * len(dense_bones):  # a limb without pairs: its rotations get none
+            A2 = np.zeros((3 * B + nd - 3 * len(dense_bones),) * 2)
+            g2 = np.zeros(len(A2))
+            A2[np.ix_(place, place)] = A
+            g2[place] = g
+            return A2, g2
+        order = np.argsort(place)
+        return A[np.ix_(order, order)], g[order]
 
     def _fixed_rows(self, ids):
         """(posed rows, each pair's row among them, their skinning weights) of fixed pairs' template points."""

@@ -238,3 +238,40 @@ def test_a_registration_rebuilt_from_its_state_poses_the_same():
     assert np.array_equal(back.posed(Rw, trans)[0], r.posed(Rw, trans)[0])
     same = r.with_state(st)  # its own sample: a copy
     assert same.T is r.T and np.array_equal(same.c, r.c) and same.c is not r.c
+
+
+def test_block_sparse_normal_equations_are_the_dense_ones():
+    """Each limb's rotations get their products from that limb's pairs only (``_bone_groups``): the same
+    J^T J and J^T r as with every bone in the dense block, with the shape, the body-shape model and the scale;
+    the limbs are the arms and legs of the human rig (the crotch's pairs shared by both legs)."""
+    from o3dskin.fitting import _bone_groups
+
+    tpl = load_template()
+    n = tpl.n_vertices
+    rng = np.random.default_rng(5)
+    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    sm = tpl.shape_model
+    kw = dict(shape_basis=Phi, shape_evals=np.ones(6), joint_regressor=joint_regressor(tpl))
+    if sm is not None:
+        kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)), **kw)
+    dense, groups = reg._groups
+    names = [tpl.skeleton.names[g[0]] for g, _ in groups]
+    assert len(groups) >= 4 and len(dense) < tpl.skeleton.n_bones // 3, names
+    everything = _bone_groups(reg._Sd, tpl.parents, dense_share=0.0)
+    assert len(everything[0]) == tpl.skeleton.n_bones and not everything[1]
+    Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.3, size=(tpl.skeleton.n_bones, 3))))
+    P, M, G = reg.posed(Rw, np.zeros(3))
+    m = 3000
+    vi = rng.integers(0, n, m)
+    nn = rng.normal(size=(m, 3))
+    nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+    per_pair = (vi, vi, P[vi], nn, rng.random(m), rng.normal(scale=0.01, size=m))
+    for flags in [(True, sm is not None, True), (False, False, False)]:
+        A, g = reg._normal_equations(per_pair, M, Rw, reg.scale * G[:, :3, 3], *flags)
+        reg._groups = everything
+        A0, g0 = reg._normal_equations(per_pair, M, Rw, reg.scale * G[:, :3, 3], *flags)
+        reg._groups = (dense, groups)
+        assert A.shape == A0.shape and np.abs(A0).max() > 0
+        np.testing.assert_allclose(A, A0, rtol=0, atol=1e-12 * np.abs(A0).max())
+        np.testing.assert_allclose(g, g0, rtol=0, atol=1e-12 * np.abs(g0).max())
