@@ -360,10 +360,10 @@ class Correspondence:
         """Mean :attr:`confidence` of the target points embedded on each body part of the template
         (:func:`o3dskin.posing.bone_parts`: the part of the bone that weighs most on the embedded point): tells
         which limb of a doubtful map is wrong."""
+        from .lbs import dominant_bones
         from .posing import bone_parts
 
-        W = self._template.weights
-        part = bone_parts(self._template.skeleton)[np.asarray(W.argmax(1)).ravel()[self.p2p]]
+        part = bone_parts(self._template.skeleton)[dominant_bones(self._template.weights)[self.p2p]]
         return {p: float(self.confidence[part == p].mean()) for p in _PART_NAMES if np.any(part == p)}
 
     def _posed_doubts(self) -> list:

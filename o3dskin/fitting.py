@@ -267,7 +267,8 @@ class LBSRegistration:
                                  shape=(len(self.V), nF))
         self._corners = tuple(np.ascontiguousarray(self.F[:, i]) for i in range(3))
         self._rest_key = None  # (basis, coefficients, rest vertices) of the last rest shape built
-        self.Phi = shape_basis
+        # (contiguous: a column slice of a basis makes every product with it several times slower)
+        self.Phi = None if shape_basis is None else np.ascontiguousarray(shape_basis, float)
         self.evals = shape_evals
         # joints that follow the rest-shape displacement (J = J0 + R Phi c): limbs change length, not only girth
         self.JPhi = None
@@ -352,7 +353,7 @@ class LBSRegistration:
             return key[3]
         X = self.V if self.c is None else self.V + self.Phi @ self.c
         if self.b is not None and np.any(self.b):
-            X = X + self.Bm @ self.b
+            X = X + (self.Bm.reshape(-1, self.Bm.shape[-1]) @ self.b).reshape(-1, 3)  # (one product, not n)
         self._rest_key = (self.Phi, None if self.c is None else self.c.copy(),
                           None if self.b is None else self.b.copy(), X)
         return X

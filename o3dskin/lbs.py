@@ -58,6 +58,28 @@ def prune_weights(W, k: int = 4) -> sp.csr_matrix:
     return normalize_weights(out)
 
 
+def dominant_bones(W) -> np.ndarray:
+    """(n,) the bone weighing most on each point (the lowest bone index among equal largest weights; 0 for a point
+    without weights): ``W.argmax(axis=1)`` of a sparse matrix, vectorised (SciPy's takes ~0.15 s for 13k
+    points)."""
+    W = sp.csr_matrix(W)
+    W.sum_duplicates()  # (also sorts the indices)
+    n = W.shape[0]
+    counts = np.diff(W.indptr)
+    rows = np.repeat(np.arange(n), counts)
+    top = np.zeros(n)
+    has = counts > 0
+    top[has] = np.maximum.reduceat(W.data, W.indptr[:-1][has])
+    out = np.zeros(n, np.int64)
+    at = np.flatnonzero(W.data == top[rows])  # the largest entries, in row order and by column within a row
+    first = np.unique(rows[at], return_index=True)
+    out[first[0]] = W.indices[at[first[1]]]
+    neg = has & (top < 0) | (has & (counts < W.shape[1]) & (top <= 0))  # an implicit zero beats them
+    if np.any(neg):
+        out[neg] = np.asarray(W[neg].toarray().argmax(1)).ravel()
+    return out
+
+
 def blend_transforms(W: sp.csr_matrix, A: np.ndarray) -> np.ndarray:
     """Per-point blended transforms (..., n, 3, 4) from weights (n, B) and A (..., B, 3, 4)."""
     A = np.asarray(A)

@@ -864,8 +864,9 @@ def _marker_labels(template: Template, per_bone: int) -> np.ndarray:
     key = ("marker_labels", int(per_bone))
     if key not in template._cache:
         s = template.skeleton
-        W = template.weights.tocsr()
-        b = np.asarray(W.argmax(axis=1)).ravel()
+        from .lbs import dominant_bones
+
+        b = dominant_bones(template.weights)
         off = template.vertices - s.heads[b]
         fr = s.frames[b]                                  # columns: local x, y (along the bone), z
         ax = np.einsum("nd,nd->n", off, fr[:, :, 0])

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from .lbs import inverse_lbs, normalize_weights
+from .lbs import dominant_bones, inverse_lbs, normalize_weights
 from .posing import STYLES, PoseSampler
 from .skeleton import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
 from .template import MACRO_PARAMS, RACE_PARAMS, MakeHumanModel, Template
@@ -199,7 +199,7 @@ def contact_pose(body: Template, sampler: PoseSampler, poses: np.ndarray, gap: f
     then swing it back (shoulder extension) until hand and thigh touch (bisection)."""
     from scipy.spatial import cKDTree
 
-    argmax = np.asarray(body.weights.argmax(axis=1)).ravel()
+    argmax = dominant_bones(body.weights)
     poser = body.poser()
     out = poses.copy()
     for side in (1.0, -1.0):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from o3dskin.lbs import Poser, inverse_lbs, lbs, prune_weights
+from o3dskin.lbs import Poser, dominant_bones, inverse_lbs, lbs, prune_weights
 from o3dskin.skeleton import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
 from o3dskin.template import MakeHumanModel, Template, load_template
 
@@ -227,6 +227,21 @@ def test_prune_weights(tpl):
     W = prune_weights(tpl.weights, 4)
     assert np.diff(W.indptr).max() <= 4
     np.testing.assert_allclose(np.asarray(W.sum(1)).ravel(), 1.0)
+
+
+def test_dominant_bones_is_the_row_argmax(tpl):
+    """The vectorised row argmax: the template's weights, and small matrices with ties, stored zeros, negative
+    entries and empty rows, all as a dense argmax says (the first column among equal largest)."""
+    import scipy.sparse as sp
+
+    assert np.array_equal(dominant_bones(tpl.weights), tpl.weights.toarray().argmax(1))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        M = sp.random(300, 9, density=0.3, random_state=rng, format="lil")
+        M[rng.integers(0, 300, 5)] = 0.0  # empty rows
+        M = M.tocsr()
+        M.data = np.round(M.data * 3) - 1.0  # -1, 0, 1, 2: ties, explicit zeros, negatives
+        assert np.array_equal(dominant_bones(M), M.toarray().argmax(1))
 
 
 def test_poser_speed_is_vectorised(tpl):
