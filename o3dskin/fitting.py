@@ -207,8 +207,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _bone_groups(S: np.ndarray, parents: np.ndarray, dense_share: float = 0.3):
-    """(bones that move most of the points, [(bones of one limb, the points they move), ...]) for block-sparse
-    normal equations: ``S`` (n, B) subtree weights. A bone moving fewer than ``dense_share`` of the points joins
+    """(bones that move most of the points, [(bones of one limb, the points they move), ...], the pairs (i, j) of
+    limbs that move common points) for block-sparse normal equations: ``S`` (n, B) subtree weights. A bone moving fewer than ``dense_share`` of the points joins
     the limb of its highest such ancestor (its subtree moves a subset of its points)."""
     moving = S > 0
     share = moving.mean(0)
@@ -221,7 +221,11 @@ def _bone_groups(S: np.ndarray, parents: np.ndarray, dense_share: float = 0.3):
             top[b] = top[p]
     dense = np.flatnonzero(~sparse)
     groups = [(np.flatnonzero(sparse & (top == t)), moving[:, top == t].any(1)) for t in np.unique(top[sparse])]
-    return dense, groups
+    return dense, groups, [(i, j) for i in range(len(groups)) for j in range(i)
+                           if np.any(groups[i][1] & groups[j][1])]  # limbs that move common points
+
+
+_BLOCK_PAIRS = 500  # pairs from which the normal equations are block-sparse
 
 
 class LBSRegistration:
@@ -258,6 +262,7 @@ class LBSRegistration:
         self.S = (self.W @ descendant_matrix(skeleton.parents)).tocsr()  # (n, B) subtree weights
         self._Sd = self.S.toarray()  # ... dense: every step gathers rows of it
         self._groups = _bone_groups(self._Sd, skeleton.parents)
+        self._no_groups = (np.arange(skeleton.n_bones), [], [])
         self.target_all = np.asarray(target, float)
         self.target_normals_all = np.asarray(target_normals, float)
         self._sample(max_points, seed)
@@ -546,7 +551,8 @@ class LBSRegistration:
         s = self.scale
         Sw = np.take(self._Sd, vi, axis=0) * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
         cxn = _cross(Pv, nn)
-        dense_bones, groups = self._groups
+        # (few pairs — a fit to fixed pairs —: the plain product, the blocks' bookkeeping would cost more)
+        dense_bones, groups, overlaps = self._groups if m >= _BLOCK_PAIRS else self._no_groups
 
         def jrot(rows, bones):
             """Rotation columns of ``bones`` on pairs ``rows`` (None: all): d(p . n)/d omega_b = S_ib (p_i - h_b)
@@ -586,27 +592,32 @@ class LBSRegistration:
             cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
         Jd = np.hstack(cols)  # the dense columns, each row times its pair's sqrt weight
         rs = r * sw
+        if not groups:
+            return Jd.T @ Jd, Jd.T @ rs
         # assembled in the order (dense columns, each limb's rotations), put in the columns' order at the end
         blocks = [(rows, jrot(rows, bones), bones) for bones, mask in groups
                   if len(rows := np.flatnonzero(mask[vi]))]
+        if len(blocks) < len(groups):  # a limb without pairs: the overlaps' numbers are of all limbs
+            overlaps = [(i, j) for i in range(len(blocks)) for j in range(i)]
         ends = np.cumsum([Jd.shape[1]] + [Jg.shape[1] for _, Jg, _ in blocks])
         A = np.empty((ends[-1], ends[-1]))
         g = np.empty(ends[-1])
         nd = Jd.shape[1]
         A[:nd, :nd] = Jd.T @ Jd
         g[:nd] = Jd.T @ rs
+        A[nd:, nd:] = 0.0  # (limbs that move no common point)
         for i, (rows, Jg, _) in enumerate(blocks):
             a0, a1 = ends[i], ends[i + 1]
             A[a0:a1, :nd] = Jg.T @ Jd[rows]
             A[:nd, a0:a1] = A[a0:a1, :nd].T
             A[a0:a1, a0:a1] = Jg.T @ Jg
             g[a0:a1] = Jg.T @ rs[rows]
-            for j in range(i):  # limbs that share pairs (both legs' near the crotch)
-                rows2, Jg2, _ = blocks[j]
-                both, ia, ib = np.intersect1d(rows, rows2, assume_unique=True, return_indices=True)
-                b0, b1 = ends[j], ends[j + 1]
-                A[a0:a1, b0:b1] = Jg[ia].T @ Jg2[ib] if len(both) else 0.0
-                A[b0:b1, a0:a1] = A[a0:a1, b0:b1].T
+        for i, j in overlaps:  # limbs that share pairs (both legs' near the crotch)
+            (rows, Jg, _), (rows2, Jg2, _) = blocks[i], blocks[j]
+            both, ia, ib = np.intersect1d(rows, rows2, assume_unique=True, return_indices=True)
+            if len(both):
+                A[ends[i]:ends[i + 1], ends[j]:ends[j + 1]] = Jg[ia].T @ Jg2[ib]
+                A[ends[j]:ends[j + 1], ends[i]:ends[i + 1]] = A[ends[i]:ends[i + 1], ends[j]:ends[j + 1]].T
         # the columns' places: each bone's rotation at 3 b, then translation, shape, morph, scale
         place = np.concatenate([(3 * dense_bones[:, None] + np.arange(3)).ravel(),
                                 np.arange(3 * B, 3 * B + nd - 3 * len(dense_bones))]

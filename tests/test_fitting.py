@@ -255,14 +255,16 @@ def test_block_sparse_normal_equations_are_the_dense_ones():
     if sm is not None:
         kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
     reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, tpl.vertices, np.ones((n, 3)), **kw)
-    dense, groups = reg._groups
+    dense, groups, overlaps = reg._groups
+    assert overlaps  # (both legs move the crotch's points)
+    blocks = reg._groups
     names = [tpl.skeleton.names[g[0]] for g, _ in groups]
     assert len(groups) >= 4 and len(dense) < tpl.skeleton.n_bones // 3, names
     everything = _bone_groups(reg._Sd, tpl.parents, dense_share=0.0)
     assert len(everything[0]) == tpl.skeleton.n_bones and not everything[1]
     Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.3, size=(tpl.skeleton.n_bones, 3))))
     P, M, G = reg.posed(Rw, np.zeros(3))
-    m = 3000
+    m = 3000  # (above _BLOCK_PAIRS: blocks)
     vi = rng.integers(0, n, m)
     nn = rng.normal(size=(m, 3))
     nn /= np.linalg.norm(nn, axis=1, keepdims=True)
@@ -271,7 +273,7 @@ def test_block_sparse_normal_equations_are_the_dense_ones():
         A, g = reg._normal_equations(per_pair, M, Rw, reg.scale * G[:, :3, 3], *flags)
         reg._groups = everything
         A0, g0 = reg._normal_equations(per_pair, M, Rw, reg.scale * G[:, :3, 3], *flags)
-        reg._groups = (dense, groups)
+        reg._groups = blocks
         assert A.shape == A0.shape and np.abs(A0).max() > 0
         np.testing.assert_allclose(A, A0, rtol=0, atol=1e-12 * np.abs(A0).max())
         np.testing.assert_allclose(g, g0, rtol=0, atol=1e-12 * np.abs(g0).max())
