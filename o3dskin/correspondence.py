@@ -1451,6 +1451,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy
 
     scores = fork_map(screen_one, cands, _WORKERS)
+    info["t_screen"] = time.perf_counter() - t0
     for c, (energy, sc) in zip(cands, scores):
         c["energy"], c["screen"] = energy, sc
         info[f"hypothesis_{c['h']}_screen"] = c["screen"]
@@ -1482,6 +1483,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
     # the best few at once (two cores)
     fulls = fork_map(full_result, cands[:n_full], _WORKERS, fork=False)
+    info["t_full"] = time.perf_counter() - t0
     for j, (c, (Rw, trans, res, shape_j, scale_j)) in enumerate(zip(cands, fulls)):
         info[f"hypothesis_{c['h']}_residual"] = res
         # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its

@@ -570,24 +570,50 @@ class LBSRegistration:
             J *= S_r[:, bones, None]
             return J.reshape(len(n_r), 3 * nb)
 
+        # each limb's pairs (the rows its bones move)
+        limbs = [(rows, bones) for bones, mask in groups if len(rows := np.flatnonzero(mask[vi]))]
         cols = [jrot(None, dense_bones), (s * sw)[:, None] * nn]
         if use_free or use_morph:
             a = (s * sw)[:, None] * np.einsum("mij,mi->mj", np.take(M, li, axis=0)[:, :, :3], nn)  # s R^T n
-            uS = None
-            if use_morph or self.JPhi is not None:
+            with_joints = use_morph or self.JPhi is not None
+            if with_joints:
                 # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
-                # (m, 3, B) sensitivity of each pair to the rest joints of the bones that move it (weighted)
+                # the sensitivity of each pair to the rest joints of the bones that move it (weighted), bones
+                # and pairs in blocks as the rotations'
                 Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                uS = (nn @ (s * np.transpose(Rp - Rw, (1, 2, 0))).reshape(3, 3 * B)).reshape(m, 3, B)
-                uS *= Sw[:, None, :]
+                Ku = s * np.transpose(Rp - Rw, (1, 2, 0))  # (3, 3, B)
+
+                def joint_terms(rows, bones):
+                    """(shape, morph) columns' joint terms of ``bones`` on pairs ``rows`` (None: all)."""
+                    n_r, S_r = (nn, Sw) if rows is None else (nn[rows], Sw[rows])
+                    nb = len(bones)
+                    U = (n_r @ Ku[:, :, bones].reshape(3, 3 * nb)).reshape(len(n_r), 3, nb)
+                    U *= S_r[:, None, bones]
+                    jc = (U.reshape(-1, nb) @ self.JPhi[bones]).reshape(len(n_r), 3, -1) \
+                        if use_free and self.JPhi is not None else None
+                    jm = U.reshape(len(n_r), -1) @ np.transpose(self.BmJ[bones], (1, 0, 2)).reshape(3 * nb, -1) \
+                        if use_morph else None
+                    return jc, jm
+
+                terms = [(None, joint_terms(None, dense_bones))] + [(rows, joint_terms(rows, bones))
+                                                                    for rows, bones in limbs]
         if use_free:
             Jc = a[:, :, None] * np.take(self.Phi, vi, axis=0)[:, None, :]  # (m, 3, k): the vertex's own displacement
-            if self.JPhi is not None:
-                Jc += (uS.reshape(3 * m, B) @ self.JPhi).reshape(m, 3, -1)  # ... and the joints'
+            if self.JPhi is not None:  # ... and the joints'
+                for rows, (jc, _) in terms:
+                    if rows is None:
+                        Jc += jc
+                    else:
+                        Jc[rows] += jc
             cols.append(Jc.reshape(m, -1))  # order (axis, k)
         if use_morph:
             Jm = np.einsum("ma,mak->mk", a, np.take(self.Bm, vi, axis=0))  # (m, M): the vertex's own displacement ...
-            cols.append(Jm + uS.reshape(m, -1) @ self._BmJ_cb)  # ... and the joints'
+            for rows, (_, jm) in terms:  # ... and the joints'
+                if rows is None:
+                    Jm += jm
+                else:
+                    Jm[rows] += jm
+            cols.append(Jm)
         if solve_scale:
             cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
         Jd = np.hstack(cols)  # the dense columns, each row times its pair's sqrt weight
@@ -595,8 +621,7 @@ class LBSRegistration:
         if not groups:
             return Jd.T @ Jd, Jd.T @ rs
         # assembled in the order (dense columns, each limb's rotations), put in the columns' order at the end
-        blocks = [(rows, jrot(rows, bones), bones) for bones, mask in groups
-                  if len(rows := np.flatnonzero(mask[vi]))]
+        blocks = [(rows, jrot(rows, bones), bones) for rows, bones in limbs]
         if len(blocks) < len(groups):  # a limb without pairs: the overlaps' numbers are of all limbs
             overlaps = [(i, j) for i in range(len(blocks)) for j in range(i)]
         ends = np.cumsum([Jd.shape[1]] + [Jg.shape[1] for _, Jg, _ in blocks])
