@@ -408,7 +408,9 @@ class LBSRegistration:
               workers: int = 1):
         """(template vertex, target point, normal) pairs from both directions; ``both_ways=False``: target ->
         template only (the first part of the two-way list)."""
-        tree_P = cKDTree(P[: self.ns], balanced_tree=False)  # built every step: the quick build pays
+        # built every step: the quick build pays (sliding midpoint, larger leaves, not compacted: ~20% less than the
+        # default build + query here, the same neighbours)
+        tree_P = cKDTree(P[: self.ns], leafsize=32, balanced_tree=False, compact_nodes=False)
         d1, i1 = tree_P.query(self.T, workers=workers)  # target -> template
         ok1 = (d1 < max_dist) & (np.sum(Pn[i1] * self.Tn, 1) > cos_min)
         if not both_ways:
