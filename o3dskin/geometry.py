@@ -557,6 +557,24 @@ def estimate_point_normals(points: np.ndarray, neighbours: np.ndarray, chunk: in
     same values as those rows of the whole)."""
     idx = np.arange(len(points)) if rows is None else np.asarray(rows, np.int64)
     n = len(idx)
+    if n >= _NORMALS_SPLIT and (os.cpu_count() or 1) > 1:
+        # two halves on two threads (the gathers, products and eigen-solves release the GIL): the same values,
+        # ~1.9x faster
+        from concurrent.futures import ThreadPoolExecutor
+
+        h = (n + 1) // 2
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="o3dskin-normals") as pool:
+            return np.vstack(list(pool.map(lambda r: _pca_normals(points, neighbours, r, chunk),
+                                           (idx[:h], idx[h:]))))
+    return _pca_normals(points, neighbours, idx, chunk)
+
+
+_NORMALS_SPLIT = 20_000  # points from which PCA normals are computed on two threads
+
+
+def _pca_normals(points: np.ndarray, neighbours: np.ndarray, idx: np.ndarray, chunk: int) -> np.ndarray:
+    """:func:`estimate_point_normals` of the rows ``idx``, on this thread."""
+    n = len(idx)
     out = np.empty((n, 3))
     for s in range(0, n, chunk):  # chunks bound the (chunk, k, 3) temporary
         r = idx[s:s + chunk]

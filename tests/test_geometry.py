@@ -482,6 +482,33 @@ def test_cloud_normals_oriented_outward_above_the_orientation_sample():
                           estimate_point_normals(forked.points, nb)[rows])
 
 
+def test_pca_normals_on_two_threads_are_the_one_thread_ones(monkeypatch):
+    """Above _NORMALS_SPLIT points the PCA normals are computed in two halves on two threads: the same values
+    (and the halves really are used: a split below the size asked for is seen)."""
+    import o3dskin.geometry as geometry_mod
+    from o3dskin.geometry import _knn, estimate_point_normals
+
+    p = sphere_cloud(3000, seed=2) * np.array([0.3, 0.9, 0.2])
+    nb = _knn(p, 12)[1]
+    nb = np.hstack([np.arange(len(nb))[:, None], nb])
+    calls = []
+    one = geometry_mod._pca_normals
+
+    def counted(points, neighbours, idx, chunk):
+        calls.append(len(idx))
+        return one(points, neighbours, idx, chunk)
+
+    monkeypatch.setattr(geometry_mod, "_pca_normals", counted)
+    monkeypatch.setattr(geometry_mod, "_NORMALS_SPLIT", 10 ** 9)
+    single = estimate_point_normals(p, nb, chunk=700)
+    assert calls == [3000]
+    monkeypatch.setattr(geometry_mod, "_NORMALS_SPLIT", 1000)
+    calls.clear()
+    split = estimate_point_normals(p, nb, chunk=700)
+    assert sorted(calls) == [1500, 1500]
+    assert np.array_equal(split, single)
+
+
 def _shell(n, axes, seed):
     u = np.random.default_rng(seed).standard_normal((n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
