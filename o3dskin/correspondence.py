@@ -1735,7 +1735,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fin["conf"], fin["tri"], fin["bary"] = explained(fin["posed"], slice(None))
     if c.get("hand_kept"):
         info["hand_kept"] = c["hand_kept"]
-    info.update(hypothesis=c["h"], tips_target=cKDTree(P).query(Ps[tipS[c["perm"]]])[1].tolist())
+    # the nearest target point of each tip (five queries need no tree of every point)
+    info.update(hypothesis=c["h"], tips_target=[int(np.argmin(np.einsum("ij,ij->i", P - q, P - q)))
+                                                for q in Ps[tipS[c["perm"]]]])
     if fin["rms"] is not None:
         info["registration_rms"] = fin["rms"]
     Rw, trans, conf, tri, bary = fin["Rw"], fin["trans"], fin["conf"], fin["tri"], fin["bary"]
