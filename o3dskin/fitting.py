@@ -546,7 +546,7 @@ class LBSRegistration:
         Block-sparse: a bone's rotation moves only the points its subtree weighs, so the rotations of each limb's
         bones (:func:`_bone_groups`: a hand's fingers, an arm, a leg) get their products from that limb's pairs
         only; the bones that move most of the body and the other unknowns from all pairs. The same sums as the
-        dense product (the products left out are of zeros), at ~40% of its cost on a human rig."""
+        dense product (the products left out are of zeros), ~1.3-2x faster on a human rig."""
         vi, li, Pv, nn, sw, r = per_pair
         m = len(vi)
         B = self.skel.n_bones

@@ -63,7 +63,9 @@ def dominant_bones(W) -> np.ndarray:
     without weights): ``W.argmax(axis=1)`` of a sparse matrix, vectorised (SciPy's takes ~0.15 s for 13k
     points)."""
     W = sp.csr_matrix(W)
-    W.sum_duplicates()  # (also sorts the indices)
+    if not W.has_canonical_format:  # (a copy: sorting in place would reorder the caller's arrays)
+        W = W.copy()
+        W.sum_duplicates()  # (also sorts the indices)
     n = W.shape[0]
     counts = np.diff(W.indptr)
     rows = np.repeat(np.arange(n), counts)

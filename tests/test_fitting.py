@@ -265,11 +265,14 @@ def test_block_sparse_normal_equations_are_the_dense_ones():
     Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.3, size=(tpl.skeleton.n_bones, 3))))
     P, M, G = reg.posed(Rw, np.zeros(3))
     m = 3000  # (above _BLOCK_PAIRS: blocks)
-    vi = rng.integers(0, n, m)
-    nn = rng.normal(size=(m, 3))
-    nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-    per_pair = (vi, vi, P[vi], nn, rng.random(m), rng.normal(scale=0.01, size=m))
-    for flags in [(True, sm is not None, True), (False, False, False)]:
+    # pairs anywhere, and pairs only where the first limb does not reach (its rotations get no products at all)
+    away = np.flatnonzero(~groups[0][1][:n])
+    for vi, flags in [(rng.integers(0, n, m), (True, sm is not None, True)),
+                      (rng.integers(0, n, m), (False, False, False)),
+                      (away[rng.integers(0, len(away), m)], (True, sm is not None, True))]:
+        nn = rng.normal(size=(m, 3))
+        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        per_pair = (vi, vi, P[vi], nn, rng.random(m), rng.normal(scale=0.01, size=m))
         A, g = reg._normal_equations(per_pair, M, Rw, reg.scale * G[:, :3, 3], *flags)
         reg._groups = everything
         A0, g0 = reg._normal_equations(per_pair, M, Rw, reg.scale * G[:, :3, 3], *flags)
