@@ -777,7 +777,14 @@ def _near_groups(points: np.ndarray, labels: np.ndarray, ncomp: int, tol: float)
     q = np.floor((points - points.min(0)) / tol).astype(np.int64) + 1
     dims = q.max(0) + 2
     key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    kl = np.unique(np.stack([key, labels.astype(np.int64)], 1), axis=0)  # (voxel, label) entries
+    lab = labels.astype(np.int64)
+    if int(dims.prod()) < (1 << 62) // max(ncomp, 1):
+        # (voxel, label) entries: one int64 per pair, unique in 1-D (~10x faster than rows of two at 1M points;
+        # the same sorted entries)
+        u = np.unique(key * ncomp + lab)
+        kl = np.stack([u // ncomp, u % ncomp], 1)
+    else:
+        kl = np.unique(np.stack([key, lab], 1), axis=0)
     ukey, start, cnt = np.unique(kl[:, 0], return_index=True, return_counts=True)
     src_all, dst_all = [], []
     g = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
