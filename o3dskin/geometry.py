@@ -1213,7 +1213,17 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
     slot_target = new_of_slot.copy()
     lost = np.flatnonzero(slot_target < 0)
     if len(lost):
-        slot_target[lost] = cKDTree(Pk).query(W[lost], k=1, workers=-1)[1]
+        found = np.full(len(lost), -1, np.int64)
+        if not was_mesh:
+            # a cloud's: the first kept one among its nearest neighbours (sorted by distance) is its nearest kept
+            # point; only those with none kept among them need a tree of the kept points (1M points: ~1 s)
+            cand = new_of_slot[knn[1][lost]]
+            first = np.argmax(cand >= 0, axis=1)
+            found = cand[np.arange(len(lost)), first]
+        rest = np.flatnonzero(found < 0)
+        if len(rest):
+            found[rest] = cKDTree(Pk).query(W[lost[rest]], k=1, workers=-1)[1]
+        slot_target[lost] = found
     inv_s = np.full(n0, -1, np.int64)  # s.points index -> new index
     inv_s[orig] = slot_target[pos]
 
