@@ -256,6 +256,20 @@ def test_point_cloud_outlier_island_dropped():
     assert s.n_points == 3000 and s.report["island_points_dropped"] == 60
 
 
+def test_dropped_cloud_points_map_to_their_nearest_kept_point():
+    """A dropped island's points scatter to their nearest kept point: found among their nearest neighbours where
+    one is kept (a 5-point island), by a search of the kept points where none is (a 60-point one)."""
+    body = sphere_cloud(3000)
+    small = sphere_cloud(5, seed=6, radius=0.01, center=(0.0, 3.0, 0.0))
+    large = sphere_cloud(60, seed=5, radius=0.05, center=(0.0, -4.0, 0.0))
+    p = np.vstack([body, small, large])
+    s = clean(p)
+    assert s.n_points == 3000 and s.report["island_points_dropped"] == 65
+    lost = np.arange(3000, 3065)
+    d2 = ((p[lost][:, None, :] - s.points[None, :, :]) ** 2).sum(-1)
+    assert np.array_equal(s.inverse_map[lost], d2.argmin(1))
+
+
 def test_touching_comparable_parts_are_kept():
     # a body made of two overlapping closed surfaces (e.g. a separate head): both kept
     v1, f1 = icosphere(3)
