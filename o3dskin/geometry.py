@@ -644,7 +644,7 @@ def _voxel_keys(P: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray, np.
         q = np.floor((P - lo) / h).astype(np.int64)
         dims = q.max(0) + 1
         keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-        count = len(np.unique(keys))
+        count = _n_distinct(keys, int(dims[0]) * int(dims[1]) * int(dims[2]))
         if target <= count <= 1.6 * target:
             break
         h *= float(np.sqrt(count / (1.25 * target))) if count > 0 else 0.5
@@ -654,9 +654,19 @@ def _voxel_keys(P: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray, np.
             q = np.floor((P - lo) / h).astype(np.int64)
             dims = q.max(0) + 1
             keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-            if len(np.unique(keys)) >= target:
+            if _n_distinct(keys, int(dims[0]) * int(dims[1]) * int(dims[2])) >= target:
                 break
     return keys, q, lo, h
+
+
+def _n_distinct(keys: np.ndarray, size: int) -> int:
+    """How many distinct values ``keys`` (in [0, size)) holds: a mark per possible value where that is cheaper
+    than sorting (1M keys: ~10x faster), else np.unique."""
+    if size <= 8 * len(keys) + 1_000_000:
+        mark = np.zeros(size, bool)
+        mark[keys] = True
+        return int(np.count_nonzero(mark))
+    return len(np.unique(keys))
 
 
 def _voxel_representatives(P: np.ndarray, target: int) -> np.ndarray:
