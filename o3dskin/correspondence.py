@@ -374,8 +374,7 @@ class Correspondence:
         return [f"arm_{s}" for s in ("l", "r") if f"arm_{s}" not in moved
                 and (self.info.get(f"arm_{s}_rigid") or [0.0])[0] > DOUBTFUL_ARM_POSE]
 
-    def _doubtful(self, pc: dict) -> list:
-        posed = self._posed_doubts()
+    def _doubtful(self, pc: dict, posed: list) -> list:
         return [p for p in JUDGED_PARTS if (p in pc and pc[p] < DOUBTFUL_PART_CONFIDENCE) or p in posed]
 
     @property
@@ -383,7 +382,7 @@ class Correspondence:
         """The head, arms and legs whose :attr:`part_confidence` is below :data:`DOUBTFUL_PART_CONFIDENCE`, and
         (after the hand search) the arms whose registered pose leaves the target near them unexplained: most often
         a limb labelled or placed wrong, even where the whole map is :attr:`reliable`."""
-        return self._doubtful(self.part_confidence)
+        return self._doubtful(self.part_confidence, self._posed_doubts())
 
     def describe_doubts(self) -> str:
         """The :attr:`doubtful_parts` in words, with their confidences ('' if none)."""
@@ -395,7 +394,7 @@ class Correspondence:
             return (f"{pc[p]:.2f}" if low or p not in posed else f"confidence {pc[p]:.2f}, its pose leaves the "
                     f"target near it unexplained")
 
-        return ", ".join(f"{_PART_NAMES[p]} ({why(p)})" for p in self._doubtful(pc))
+        return ", ".join(f"{_PART_NAMES[p]} ({why(p)})" for p in self._doubtful(pc, posed))
 
     @property
     def basis_template(self):
@@ -626,6 +625,22 @@ def _refit_limb(base, T, Tn, tv, Rw, trans, lam_bones, steps):
     return R, r.posed(R, t2)[0]
 
 
+def _beats_registered(q: np.ndarray, e0: np.ndarray, q0: np.ndarray) -> bool:
+    """The hand and arm searches' rule: a refit limb whose per-point explanation ``q`` clearly gains over the
+    better of the registered limb as it is (``e0``) and refitted as it is (``q0``)."""
+    return _clear_gain(q - (e0 if e0.mean() > q0.mean() else q0))
+
+
+def _reposed(fin: dict, base, R_out: np.ndarray, changed: list) -> tuple:
+    """(registration ``fin`` with world rotations ``R_out`` and its posed vertices and joints, if any limb
+    ``changed``; the limbs changed)."""
+    out = dict(fin)
+    if changed:
+        posed_all, _, G = base.posed(R_out, fin["trans"])
+        out.update(Rw=R_out, posed=posed_all[: base.ns], joints=base.scale * G[:, :3, 3])
+    return out, tuple(changed)
+
+
 def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     """---- 7. the hands' search on the finished registration ``fin`` (its registration ``base``); returns the
     registration (its embedding not yet redone) and the hands it turned."""
@@ -679,20 +694,17 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
     hands, turns = [h for h, hq in zip(hands, turns) if hq], [hq for hq in turns if hq]  # (nothing to try)
     jobs = [(h, Q) for h, hq in zip(hands, turns) for Q in [np.eye(3)] + hq]
     done = iter(fork_map(fit, jobs, _WORKERS))
-    out, R_out, changed = dict(fin), Rw.copy(), []
+    R_out, changed = Rw.copy(), []
     for h, hq in zip(hands, turns):
-        cands = [next(done) for _ in range(1 + len(hq))]
+        cands = [next(done) for _ in range(1 + len(hq))]  # the identity turn first
         e0 = explained(posed, h["local"])[0]
         qs = [float(c_[0].mean()) for c_ in cands]
         info[f"{h['side']}_search"] = [round(float(e0.mean()), 4)] + [round(q, 4) for q in qs]
         j = int(np.argmax(qs))
-        if j > 0 and _clear_gain(cands[j][0] - (e0 if e0.mean() > qs[0] else cands[0][0])):
+        if j > 0 and _beats_registered(cands[j][0], e0, cands[0][0]):
             R_out[h["chain"]] = cands[j][1]
             changed.append(h["side"])
-    if changed:
-        posed_all, _, G = base.posed(R_out, fin["trans"])
-        out.update(Rw=R_out, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
-    return out, tuple(changed)
+    return _reposed(fin, base, R_out, changed)
 
 
 _ARM_SEARCH = True  # the arm search runs with the hand search (the tests switch it off to see what it changes)
@@ -740,7 +752,7 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
     diag = float(np.linalg.norm(P.max(0) - P.min(0)))
     cap = 0.05 * diag
     dirs = _sphere_dirs(_ARM_DIRS)
-    out, R_out, changed = dict(fin), Rw.copy(), []
+    R_out, changed = Rw.copy(), []
     jobs = []
     for side in ("l", "r"):
         arm = np.flatnonzero(parts == f"arm_{side}")
@@ -831,26 +843,20 @@ def _refit_arms(fin, base, P, nrm, skel, weights, explained, info, seed):
                                  job["lam_bones"], _ARM_STEPS)
         return explained(posed_a[:nv], job["judge"])[0], R[job["chain"]]
 
-    if not jobs:
-        return out, ()
-    done = fork_map(fit, jobs, _WORKERS)
+    done = fork_map(fit, jobs, _WORKERS) if jobs else []
     for side in ("l", "r"):
         js = [(jb, d) for jb, d in zip(jobs, done) if jb["side"] == side]
         if not js:
             continue
         base_q = [d[0] for jb, d in js if jb.get("current")][0]
         e0 = explained(posed, js[0][0]["judge"])[0]
-        ref = e0 if e0.mean() > base_q.mean() else base_q
         qs = [float(d[0].mean()) for jb, d in js]
         info[f"arm_{side}_search"] = [round(float(e0.mean()), 4)] + [round(q, 4) for q in qs]
         j = int(np.argmax(qs))
-        if not js[j][0].get("current") and _clear_gain(js[j][1][0] - ref):
+        if not js[j][0].get("current") and _beats_registered(js[j][1][0], e0, base_q):
             R_out[js[j][0]["chain"]] = js[j][1][1]
             changed.append(f"arm_{side}")
-    if changed:
-        posed_all, _, G = base.posed(R_out, fin["trans"])
-        out.update(Rw=R_out, posed=posed_all[:nv], joints=base.scale * G[:, :3, 3])
-    return out, tuple(changed)
+    return _reposed(fin, base, R_out, changed)
 
 
 _TEMPLATE_GEODESICS_VERSION = "2"

@@ -788,7 +788,7 @@ def _near_groups(points: np.ndarray, labels: np.ndarray, ncomp: int, tol: float)
     dims = q.max(0) + 2
     key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
     lab = labels.astype(np.int64)
-    if int(dims.prod()) < (1 << 62) // max(ncomp, 1):
+    if int(dims[0]) * int(dims[1]) * int(dims[2]) < (1 << 62) // max(ncomp, 1):  # (Python integers: no overflow)
         # (voxel, label) entries: one int64 per pair, unique in 1-D (~10x faster than rows of two at 1M points;
         # the same sorted entries)
         u = np.unique(key * ncomp + lab)
