@@ -5,7 +5,8 @@ forward kinematics of the template skeleton — its rest directions, scaled to t
 target's joints — lands on the target's joints:
 
 * stage 1: global rotation + translation, Kabsch on the torso joints (:func:`o3dskin.fitting.core_joints`);
-* stage 2: translation + every joint's rotation by ``scipy.optimize.least_squares`` with an analytic Jacobian,
+* stage 2: translation + every joint's rotation by SciPy's ``dogbox`` trust-region least squares with an analytic
+  Jacobian (each Gauss-Newton step from the normal equations; ``solver="scipy"``: ``least_squares`` itself),
   residuals ``FK(rest joints, theta, t) - J`` (scaled by the body size) and ``sqrt(lambda) theta_q`` for every
   non-root bone. A rotation about a bone's own axis (a twist) moves no joint when the bone has one child, so
   without the penalty the solver keeps whatever twist its path produced; ``mode="schedule"`` (default) grows
@@ -43,6 +44,7 @@ __all__ = ["recover_rest_pose", "twist_angles", "rest_joints_from_pose", "unpose
            "scaled_rest_joints", "fk_residuals", "Markers", "MODES", "RestPoseError"]
 
 MODES = ("schedule", "fixed-lambda", "no-reg")
+SOLVERS = ("normal", "scipy")
 
 
 class RestPoseError(ValueError):
@@ -162,7 +164,6 @@ class _Problem:
         self.att, self.U, self.T, self.w = att, U, T, w
         S = sp.csr_matrix((vals, (rows, cols)), shape=(len(T), len(att)))
         self.S = S
-        self.S3 = sp.kron(S, sp.eye(3), format="csr")
         qs, ks = [], []
         for i, a in enumerate(att):
             k = a
@@ -171,6 +172,14 @@ class _Problem:
                 ks.append(k)
                 k = self.par[k]
         self.pq, self.pk = np.array(qs, np.int64), np.array(ks, np.int64)
+        # the Jacobian's data rows, scattered: attached point i sits in residual point res[i] with share[i]
+        # (each column of S holds one entry), so block (i, k) adds share[i] w / h d x_i / d theta_k there
+        res = np.asarray(rows, np.int64)         # cols == arange(len(att))
+        self._res, self._share = res, np.asarray(vals, np.float64)
+        ncol = 3 * B + 3
+        r3 = 3 * res[self.pq][:, None, None] + np.arange(3)[None, :, None]
+        c3 = 3 * self.pk[:, None, None] + np.arange(3)[None, None, :]
+        self._flat = (r3 * ncol + c3).ravel()
 
     def unpack(self, x):
         return x[: 3 * self.B].reshape(self.B, 3), x[3 * self.B:]
@@ -220,22 +229,26 @@ class _Problem:
         Rw = G[:, :3, :3]
         Xb = G[:, :3, 3]
         B = self.B
-        na = len(self.att)
-        Jp = np.zeros((3 * na, 3 * B + 3))
+        ncol = 3 * B + 3
         # d p_i / d theta_k = -[p_i - x_k]_x Rw_parent(k) J_l(theta_k), k the bone p_i rides on or an ancestor
         Rp = np.empty((B, 3, 3))
         Rp[0] = np.eye(3)
         Rp[1:] = Rw[self.par[1:]]
-        M = Rp @ _left_jacobian(theta)
-        blocks = -_skew(X[self.pq] - Xb[self.pk]) @ M[self.pk]
-        rows = 3 * self.pq[:, None] + np.arange(3)[None, :]
-        cols = 3 * self.pk[:, None] + np.arange(3)[None, :]
-        Jp[rows[:, :, None], cols[:, None, :]] = blocks
-        for d in range(3):
-            Jp[3 * np.arange(na) + d, 3 * B + d] = 1.0
-        Jac = np.zeros((self.n_residuals(), 3 * B + 3))
+        M = (Rp @ _left_jacobian(theta))[self.pk]
+        v = X[self.pq] - Xb[self.pk]
+        c = (self._share * self.w[self._res] / self.h)[self.pq]
+        v = v * c[:, None]
+        blocks = np.empty_like(M)                   # -[v]_x M, row by row
+        blocks[:, 0] = v[:, 2, None] * M[:, 1] - v[:, 1, None] * M[:, 2]
+        blocks[:, 1] = v[:, 0, None] * M[:, 2] - v[:, 2, None] * M[:, 0]
+        blocks[:, 2] = v[:, 1, None] * M[:, 0] - v[:, 0, None] * M[:, 1]
+        Jac = np.bincount(self._flat, blocks.ravel(), minlength=self.n_residuals() * ncol)
+        Jac = Jac.reshape(self.n_residuals(), ncol)
         m = 3 * len(self.T)
-        Jac[:m] = (self.S3 @ Jp) * (np.repeat(self.w, 3) / self.h)[:, None]
+        wt = self.w / self.h                        # the translation moves every point of a residual (shares sum to 1)
+        tot = np.bincount(self._res, self._share, minlength=len(self.T)) * wt
+        for d in range(3):
+            Jac[3 * np.arange(len(self.T)) + d, 3 * B + d] = tot
         if self.lam > 0:
             sl = np.sqrt(self.lam)
             i = np.arange(len(self.pen))
@@ -368,7 +381,82 @@ def _blas_single_thread():
     return single()
 
 
-def _run_rounds(pr: "_Problem", x: np.ndarray, lams: list, mode: str, iters: int, fit_tol, history: list):
+def _box_dogleg(fun, jac, x0: np.ndarray, max_nfev: int, ftol: float, xtol: float, gtol: float):
+    """Unbounded ``least_squares(method="dogbox", x_scale=1)``: the same dogleg steps in a box trust region, the
+    same radius updates and stopping tests, but each Gauss-Newton step from the Cholesky factor of the normal
+    equations ``J^T J`` (Jacobi-scaled) instead of an SVD of ``J`` (825 x 162 here: ~1.5 vs ~10 ms), falling back to
+    the SVD when the factor fails. For full-rank Jacobians only (the penalised rounds). Returns ``(x, cost, nfev)``."""
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+    x = np.array(x0, np.float64)
+    f = fun(x)
+    J = jac(x)
+    nfev = 1
+    cost = 0.5 * float(f @ f)
+    g = J.T @ f
+    delta = float(np.max(np.abs(x))) or 1.0
+    while True:
+        if float(np.max(np.abs(g))) < gtol or nfev >= max_nfev:
+            break
+        A = J.T @ J
+        d = np.sqrt(np.maximum(np.diag(A), 1e-300))
+        try:
+            newton = -cho_solve(cho_factor(A / np.outer(d, d)), g / d) / d
+            if not np.all(np.isfinite(newton)):
+                raise LinAlgError("non-finite step")
+        except LinAlgError:
+            newton = np.linalg.lstsq(J, -f, rcond=-1)[0]
+        Jg = J @ g
+        a, b = 0.5 * float(Jg @ Jg), -float(g @ g)      # the model along -g: a t^2 + b t
+        reduction, status = -1.0, None
+        while reduction <= 0 and nfev < max_nfev:
+            if np.all(np.abs(newton) <= delta):
+                step, hit = newton, False
+            else:
+                with np.errstate(divide="ignore"):
+                    to_box = float(np.min(np.where(g != 0, delta / np.abs(g), np.inf)))
+                t = to_box
+                if a != 0 and 0 < -0.5 * b / a < to_box and (-0.5 * b / a) * (a * (-0.5 * b / a) + b) < t * (a * t + b):
+                    t = -0.5 * b / a
+                cauchy = -t * g
+                diff = newton - cauchy
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    lim = np.where(diff != 0, np.maximum((-delta - cauchy) / diff, (delta - cauchy) / diff), np.inf)
+                size = float(np.min(lim))
+                step, hit = cauchy + size * diff, bool(np.isfinite(size))
+            Js = J @ step
+            predicted = -(0.5 * float(Js @ Js) + float(g @ step))
+            x_new = x + step
+            f_new = fun(x_new)
+            nfev += 1
+            step_inf = float(np.max(np.abs(step)))
+            if not np.all(np.isfinite(f_new)):
+                delta = 0.25 * step_inf
+                continue
+            cost_new = 0.5 * float(f_new @ f_new)
+            reduction = cost - cost_new
+            ratio = reduction / predicted if predicted > 0 else (1.0 if predicted == reduction == 0 else 0.0)
+            if ratio < 0.25:
+                delta = 0.25 * step_inf
+            elif ratio > 0.75 and hit:
+                delta *= 2.0
+            f_ok = reduction < ftol * cost and ratio > 0.25
+            x_ok = float(np.linalg.norm(step)) < xtol * (xtol + float(np.linalg.norm(x)))
+            status = 1 if (f_ok or x_ok) else None
+            if status is not None:
+                break
+        if reduction > 0:
+            x, f, cost = x_new, f_new, cost_new
+            if status is None:
+                J = jac(x)
+                g = J.T @ f
+        if status is not None:
+            break
+    return x, cost, nfev
+
+
+def _run_rounds(pr: "_Problem", x: np.ndarray, lams: list, mode: str, iters: int, fit_tol, history: list,
+                solver: str = "normal"):
     """The stage-2 solves, one per lambda (warm-started); the schedule stops at the first round that no longer
     fits the data (joints, markers) within ``fit_tol`` of the first round and keeps the previous one."""
     base = None
@@ -377,20 +465,25 @@ def _run_rounds(pr: "_Problem", x: np.ndarray, lams: list, mode: str, iters: int
         # Levenberg-Marquardt (MINPACK) without the penalty; with it, the flat directions (twists that move
         # nothing) have curvature lambda only, which LM's damping crawls along — dogbox takes them in a few steps.
         # Later rounds start next to their optimum: a short budget is enough.
-        res = least_squares(pr.residuals, x, jac=pr.jacobian, method="dogbox" if lm > 0 else "lm",
-                            max_nfev=iters if r == 0 else min(iters, 40), xtol=1e-8, ftol=1e-8, gtol=1e-8)
-        data_rms = pr.data_rms(res.x)
+        budget = iters if r == 0 else min(iters, 40)
+        if lm > 0 and solver == "normal":
+            x_r, cost, nfev = _box_dogleg(pr.residuals, pr.jacobian, x, budget, 1e-8, 1e-8, 1e-8)
+        else:
+            res = least_squares(pr.residuals, x, jac=pr.jacobian, method="dogbox" if lm > 0 else "lm",
+                                max_nfev=budget, xtol=1e-8, ftol=1e-8, gtol=1e-8)
+            x_r, cost, nfev = res.x, res.cost, res.nfev
+        data_rms = pr.data_rms(x_r)
         accept = True
         if mode == "schedule":
             if base is None:
                 base = data_rms
             accept = bool(np.all(data_rms <= base * (1.0 + fit_tol[1]) + fit_tol[0]))
-        history.append(dict(lam=float(lm), cost=float(res.cost), nfev=int(res.nfev),
+        history.append(dict(lam=float(lm), cost=float(cost), nfev=int(nfev),
                             joints_rms_mm=float(data_rms[0] * 1000), markers_rms_mm=float(data_rms[1] * 1000),
                             accepted=bool(accept)))
         if not accept:
             break
-        x = res.x
+        x = x_r
     return x
 
 
@@ -399,7 +492,7 @@ def recover_rest_pose(template, target_joints, *, mode: str = "schedule", init=N
                       marker_weight: float = 0.2, scale_bones: bool = True,
                       lam_range: tuple[float, float] = (1e-6, 1e-2), rounds: int = 5,
                       fit_tol: tuple[float, float] = (1e-4, 0.05), robust: float | None = None,
-                      robust_passes: int = 2):
+                      robust_passes: int = 2, solver: str = "normal"):
     """The pose that carries the template skeleton onto ``target_joints``: returns ``(pose (B, 3), trans (3,), info)``.
 
     Args:
@@ -425,6 +518,11 @@ def recover_rest_pose(template, target_joints, *, mode: str = "schedule", init=N
             the rest).
         scale_bones: fit the template's rest directions scaled to the target's bone lengths (default) rather than
             the template's own lengths.
+        solver: the penalised solves' steps — ``"normal"`` (default): SciPy's ``dogbox`` trust-region method
+            (unbounded) with each Gauss-Newton step solved from the normal equations (Cholesky; ~4x faster per
+            step than the SVD of the Jacobian, the same fits to ~1e-6 mm); ``"scipy"``:
+            ``scipy.optimize.least_squares(method="dogbox")`` itself. ``no-reg`` solves by Levenberg-Marquardt
+            (``least_squares(method="lm")``) either way.
     info: ``joints`` — the target joints with every placement handle moved to where the fitted pose puts it (use
     these as the rigged target's joints and for :func:`unpose`); ``rms_mm`` / ``max_mm`` joint residual (skinned
     bones); ``twist_deg`` (B,); ``mean_twist_deg`` (mean |twist| of the non-root skinned bones); ``rounds``
@@ -438,6 +536,8 @@ def recover_rest_pose(template, target_joints, *, mode: str = "schedule", init=N
         raise RestPoseError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if int(iters) < 1:
         raise RestPoseError(f"iters must be >= 1, got {iters}")
+    if solver not in SOLVERS:
+        raise RestPoseError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
     w = _skinned(template, B).astype(float) if joint_weights is None else _check(joint_weights, (B,), "joint weights")
     if np.any(w < 0) or w.sum() <= 0:
         raise RestPoseError("joint weights: must be non-negative and not all zero")
@@ -485,7 +585,7 @@ def recover_rest_pose(template, target_joints, *, mode: str = "schedule", init=N
     history = []
     with _blas_single_thread():
         x0 = x
-        x = _run_rounds(pr, x0, lams, mode, int(iters), fit_tol, history)
+        x = _run_rounds(pr, x0, lams, mode, int(iters), fit_tol, history, solver)
         if robust:
             # iteratively reweighted: joints / markers far from what the others agree on (a poor map) lose weight
             w0 = pr.w.copy()
@@ -493,7 +593,7 @@ def recover_rest_pose(template, target_joints, *, mode: str = "schedule", init=N
                 Xp, _ = pr.points(*pr.unpack(x))
                 d = np.linalg.norm(Xp - pr.T, axis=1)
                 pr.w = w0 / (1.0 + (d / float(robust)) ** 2)
-                x = _run_rounds(pr, x, lams, mode, int(iters), fit_tol, history)
+                x = _run_rounds(pr, x, lams, mode, int(iters), fit_tol, history, solver)
             pr.w = w0
     theta, trans = pr.unpack(x)
     pose = matrix_to_axis_angle(axis_angle_to_matrix(theta))   # canonical axis-angle (angle in [0, pi])

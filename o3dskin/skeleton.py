@@ -221,6 +221,25 @@ def transport_frames(frames: np.ndarray, old_dir: np.ndarray, new_dir: np.ndarra
     return axis_angle_to_matrix(aa) @ frames
 
 
+_LEVELS: dict = {}
+
+
+def _depth_levels(parents: np.ndarray) -> list:
+    """``[(bones, their parents), ...]`` for depths 1, 2, ... of a parents-first tree (cached per tree)."""
+    key = parents.tobytes()
+    out = _LEVELS.get(key)
+    if out is None:
+        par = parents.astype(np.int64)
+        depth = np.zeros(len(par), np.int64)
+        for q in range(1, len(par)):
+            depth[q] = depth[par[q]] + 1
+        out = [(np.flatnonzero(depth == d), par[depth == d]) for d in range(1, int(depth.max(initial=0)) + 1)]
+        if len(_LEVELS) > 64:
+            _LEVELS.clear()
+        _LEVELS[key] = out
+    return out
+
+
 def forward_kinematics(parents: np.ndarray, heads: np.ndarray, poses, trans=None):
     """Global bone transforms for a batch of poses.
 
@@ -249,10 +268,10 @@ def forward_kinematics(parents: np.ndarray, heads: np.ndarray, poses, trans=None
     At = np.empty(batch + (B, 3))
     AR[..., 0, :, :] = R[..., 0, :, :]
     At[..., 0, :] = local_t[..., 0, :] + t
-    for q in range(1, B):
-        p = parents[q]
-        AR[..., q, :, :] = AR[..., p, :, :] @ R[..., q, :, :]
-        At[..., q, :] = np.einsum("...ij,...j->...i", AR[..., p, :, :], local_t[..., q, :]) + At[..., p, :]
+    for q, p in _depth_levels(parents):   # every bone of one depth at once (11 levels for 53 bones)
+        ARp = AR[..., p, :, :]
+        AR[..., q, :, :] = ARp @ R[..., q, :, :]
+        At[..., q, :] = np.einsum("...nij,...nj->...ni", ARp, local_t[..., q, :]) + At[..., p, :]
     G = np.zeros(batch + (B, 4, 4))
     G[..., :3, :3] = AR
     G[..., :3, 3] = At + np.einsum("...bij,bj->...bi", AR, heads)

@@ -95,6 +95,43 @@ def test_modes_run_and_schedule_has_least_twist(tpl, gen):
     assert seed["schedule"] <= seed["fixed-lambda"] < seed["no-reg"] and seed["no-reg"] > 10.0
 
 
+@pytest.mark.parametrize("mode,init", [("schedule", None), ("fixed-lambda", "kabsch")])
+def test_normal_equation_solver_matches_scipy_dogbox(tpl, gen, mode, init):
+    """The default penalised solver (dogbox's steps, Gauss-Newton by Cholesky) takes SciPy's path: the same
+    function evaluations per round and the same pose to 1e-7 rad, from a start far from the answer too."""
+    c = gen.case(1, kind="cloud")
+    cor = gt_corr(c)
+    J = transfer_skeleton(tpl, c.points, cor)
+    mk = surface_markers(tpl, c.points, cor)
+    out = {sv: recover_rest_pose(tpl, J, mode=mode, init=init, markers=mk, solver=sv) for sv in ("normal", "scipy")}
+    (p1, t1, i1), (p2, t2, i2) = out["normal"], out["scipy"]
+    assert [r["nfev"] for r in i1["rounds"]] == [r["nfev"] for r in i2["rounds"]]
+    assert [r["accepted"] for r in i1["rounds"]] == [r["accepted"] for r in i2["rounds"]]
+    assert np.abs(p1 - p2).max() < 1e-7 and np.abs(t1 - t2).max() < 1e-9
+    assert abs(i1["mean_twist_deg"] - i2["mean_twist_deg"]) < 1e-5
+    with pytest.raises(RestPoseError, match="solver"):
+        recover_rest_pose(tpl, J, solver="svd")
+
+
+def test_forward_kinematics_by_levels_matches_bone_by_bone(tpl):
+    """Forward kinematics solves every bone of one depth at once: the same transforms as the chain product."""
+    s = tpl.skeleton
+    rng = np.random.default_rng(3)
+    pose, t = rng.normal(0, 0.4, (2, s.n_bones, 3)), rng.normal(0, 0.1, (2, 3))
+    G, A = forward_kinematics(s.parents, s.heads, pose, t)
+    R = axis_angle_to_matrix(pose)
+    for b in range(2):
+        Gq = np.zeros((s.n_bones, 4, 4))
+        for q in range(s.n_bones):
+            L = np.eye(4)
+            L[:3, :3] = R[b, q]
+            L[:3, 3] = s.heads[q] - R[b, q] @ s.heads[q] + (t[b] if q == 0 else 0.0)
+            Gq[q] = L if q == 0 else Gq[s.parents[q]] @ L
+        Gq[:, :3, 3] += np.einsum("qij,qj->qi", Gq[:, :3, :3], s.heads)
+        assert np.abs(G[b] - Gq).max() < 1e-12
+        assert np.abs(A[b, :, :, 3] - (G[b, :, :3, 3] - np.einsum("qij,qj->qi", G[b, :, :3, :3], s.heads))).max() < 1e-12
+
+
 def test_twist_angles(tpl):
     s = tpl.skeleton
     q = s.index("lowerarm_l")
