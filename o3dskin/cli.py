@@ -486,5 +486,17 @@ def main(argv=None) -> int:
         return 1
 
 
+def run() -> None:
+    """The ``o3dskin`` command: :func:`main`, then the process ends at once — its outputs are written and closed,
+    and tearing down the interpreter (Open3D, SciPy, the arrays of a rig) only adds 0.2-0.3 s to every command."""
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            code = code or 1
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

@@ -34,7 +34,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from .fitting import core_joints, kabsch, pose_from_joints, world_from_relative
 from .lbs import as_weights, inverse_lbs
@@ -469,6 +468,8 @@ def _run_rounds(pr: "_Problem", x: np.ndarray, lams: list, mode: str, iters: int
         if lm > 0 and solver == "normal":
             x_r, cost, nfev = _box_dogleg(pr.residuals, pr.jacobian, x, budget, 1e-8, 1e-8, 1e-8)
         else:
+            from scipy.optimize import least_squares  # (only here: importing scipy.optimize costs ~0.1 s)
+
             res = least_squares(pr.residuals, x, jac=pr.jacobian, method="dogbox" if lm > 0 else "lm",
                                 max_nfev=budget, xtol=1e-8, ftol=1e-8, gtol=1e-8)
             x_r, cost, nfev = res.x, res.cost, res.nfev

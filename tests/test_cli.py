@@ -333,6 +333,22 @@ def test_console_script_one_line_error(tmp_path):
     assert "rig not found" in p.stderr and not (tmp_path / "o.glb").exists()
 
 
+def test_console_script_success_writes_and_reports(tmp_path):
+    """The entry point ends the process at once after a command (no interpreter teardown): what it wrote is
+    complete, its report line reaches a pipe, and the exit status is the command's."""
+    exe = Path(sys.executable).parent / "o3dskin"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "o3dskin.cli"]
+    p = subprocess.run(cmd + ["synth", "--n", "1", "--kinds", "cloud", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().startswith("wrote 1 cases")
+    with np.load(tmp_path / "case_000_cloud.npz") as z:
+        assert z["points"].shape[1] == 3 and len(z["points"]) > 1000
+    p = subprocess.run([sys.executable, "-m", "o3dskin.cli", "synth", "--n", "1", "--kinds", "blob", "--out",
+                        str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "unknown kind" in p.stderr and not (tmp_path / "x").exists()
+
+
 # ------------------------------------------------------------------------------------------------ demo
 @pytest.mark.slow
 def test_demo_wiring_with_ground_truth_rigs(capsys, tmp_path, monkeypatch):
