@@ -497,8 +497,9 @@ def _patch(points: np.ndarray, faces: np.ndarray | None, unknown: np.ndarray, ri
         if len(front) == 0:
             break
         _, nb = tree.query(points[front], k=k + 1, workers=-1)
-        new = np.unique(nb.ravel())
-        new = new[~mask[new]]
+        hit = np.zeros(n, bool)
+        hit[nb.ravel()] = True  # (the sorted distinct neighbours, without a sort)
+        new = np.flatnonzero(hit & ~mask)
         mask[new] = True
         front = new
     return np.flatnonzero(mask), None
@@ -545,10 +546,11 @@ def inpaint_weights(points: np.ndarray, faces: np.ndarray | None, W0, known: np.
     u_loc = unknown[idx]
     k_loc = ~u_loc
     # unknown components not connected to a known point keep W0
-    Luu = L[u_loc][:, u_loc]
+    Lu0 = L[u_loc]
+    Luu = Lu0[:, u_loc]
     ncomp, lab = connected_components(Luu, directed=False)
     touches = np.zeros(ncomp, bool)
-    Luk = L[u_loc][:, k_loc]
+    Luk = Lu0[:, k_loc]
     touches[np.unique(lab[np.diff(Luk.indptr) > 0])] = True
     free = touches[lab]
     if not free.all():
@@ -558,18 +560,25 @@ def inpaint_weights(points: np.ndarray, faces: np.ndarray | None, W0, known: np.
         u_loc = ~k_loc
     if not u_loc.any():
         return Wd, info
+    # only the unknown rows of Q are needed: rows of a sparse product are computed independently (the same values
+    # as those rows of the whole product, several times fewer of them)
+    Lu = L[u_loc]
     if int(u_loc.sum()) <= max_biharmonic:
-        Q = (L @ sp.diags(1.0 / m) @ L).tocsr()
+        Qu = (Lu @ sp.diags(1.0 / m) @ L).tocsr()
     else:  # very large holes (a failed map): harmonic fill, ~10x sparser factorisation
-        Q = L.tocsr()
+        Qu = Lu.tocsr()
         info["harmonic"] = True
     if laplacian_weight:
-        Q = Q + float(laplacian_weight) * L
-    Qu = Q[u_loc]
+        Qu = Qu + float(laplacian_weight) * Lu
     Quu = Qu[:, u_loc].tocsc()
     Quk = Qu[:, k_loc]
     Wk = Wd[idx[k_loc]]
-    cols = np.flatnonzero(np.any(Wk[np.unique(Quk.indices)] != 0, axis=0)) if Quk.nnz else np.zeros(0, np.int64)
+    if Quk.nnz:
+        used = np.zeros(Quk.shape[1], bool)
+        used[Quk.indices] = True
+        cols = np.flatnonzero(np.any(Wk[used] != 0, axis=0))
+    else:
+        cols = np.zeros(0, np.int64)
     out = Wd.copy()
     ui = idx[u_loc]
     out[ui] = 0.0

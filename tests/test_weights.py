@@ -250,6 +250,33 @@ def test_inpaint_partition_of_unity_and_constants():
         assert np.all(Wc[~known, 0] > -0.05) and np.all(Wc[~known, 0] < 1.05)
 
 
+@pytest.mark.parametrize("lap_w,max_bi", [(0.0, 15000), (0.1, 15000), (0.1, 0)])
+def test_inpaint_solves_the_squared_laplacian_system(lap_w, max_bi):
+    """The filled rows minimise tr(W^T Q W) with the known rows fixed: Q = L M^-1 L (+ w L), or Q = L for the
+    harmonic fill of very large holes — checked against the whole system assembled and solved densely."""
+    import open3d as o3d
+
+    from o3dskin.weights import _laplacian
+
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=12)
+    V = np.asarray(m.vertices)
+    F = np.asarray(m.triangles).astype(np.int64)
+    rng = np.random.default_rng(1)
+    W0 = rng.random((len(V), 4))
+    W0 /= W0.sum(1, keepdims=True)
+    known = V[:, 0] < 0.2
+    W, info = inpaint_weights(V, F, W0, known, laplacian_weight=lap_w, full_fraction=0.0, max_biharmonic=max_bi)
+    assert info.get("harmonic", False) == (max_bi == 0)
+    L, mass = _laplacian(V, F)
+    L = L.toarray()
+    Q = L if max_bi == 0 else L @ np.diag(1.0 / mass) @ L
+    Q = Q + lap_w * L
+    u = ~known
+    X = np.linalg.solve(Q[np.ix_(u, u)], -Q[np.ix_(u, known)] @ W0[known])
+    np.testing.assert_allclose(W[u], X, atol=1e-9)
+    np.testing.assert_array_equal(W[known], W0[known])
+
+
 def test_errors(tpl, cloud_case):
     c, shape = cloud_case
     corr = gt_corr(c, shape, tpl)
