@@ -529,11 +529,14 @@ def _coherent_order(points: np.ndarray, cells: int = 200) -> np.ndarray:
     return np.argsort((q[:, 1] * dims[0] + q[:, 0]) * dims[2] + q[:, 2], kind="stable")
 
 
+_COHERENT_FROM = 150_000  # queries from which the coherent order pays (60k: 5-20% slower; 250k: 20-30% faster)
+
+
 def _query_coherent(tree: cKDTree, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """``tree.query(queries, k, workers=-1)``, the same distances and indices, faster for many queries: they
     are answered in a spatially coherent order (a 1M-point cloud's 17 nearest neighbours: 7.6 -> 3.3 s on
     2 cores; a random order makes every query miss the cache)."""
-    if len(queries) < 50_000:
+    if len(queries) < _COHERENT_FROM:
         return tree.query(queries, k=k, workers=-1)
     o = _coherent_order(queries)
     d, i = tree.query(queries[o], k=k, workers=-1)

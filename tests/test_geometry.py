@@ -362,10 +362,10 @@ def test_dense_cloud_normals_from_voxel_centroids():
 def test_coherent_queries_answer_like_the_tree():
     from scipy.spatial import cKDTree
 
-    from o3dskin.geometry import _query_coherent
+    from o3dskin.geometry import _COHERENT_FROM, _query_coherent
 
     rng = np.random.default_rng(6)
-    pts, q = rng.random((30_000, 3)), rng.random((60_000, 3))
+    pts, q = rng.random((30_000, 3)), rng.random((_COHERENT_FROM + 10_000, 3))  # (the coherent order's path)
     tree = cKDTree(pts)
     for k in (1, 5):
         d0, i0 = tree.query(q, k=k)
