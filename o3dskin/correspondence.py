@@ -1531,12 +1531,23 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     diag = np.linalg.norm(P.max(0) - P.min(0))
     Fm = template.faces
 
+    last_surface: list = [None]  # (posed vertices, their ClosestOnMesh): one registered surface asked again
+
     def explained(posed, idx):
         """How well the posed template vertices ``posed`` explain each target point ``P[idx]``: near its surface
         and facing the same way (1 on the surface, 0 far or facing away); with the closest triangles and their
-        barycentric coordinates."""
+        barycentric coordinates. The same ``posed`` array asked again (the hands' search, the final embedding)
+        reuses its surface's search structure."""
+        from .synth import ClosestOnMesh
+
         Q = P[idx]
-        q, tri, bary = closest_surface(posed, Fm, Q)
+        last = last_surface[0]
+        if last is not None and last[0] is posed:
+            surface = last[1]
+        else:
+            surface = ClosestOnMesh(posed, Fm)
+            last_surface[0] = (posed, surface)
+        q, tri, bary = surface(Q)
         d = np.linalg.norm(q - Q, axis=1)
         fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)

@@ -138,20 +138,44 @@ def surface_samples(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generat
     return tri, bary
 
 
+class ClosestOnMesh:
+    """Closest points of one triangle mesh (V, F), for many queries: Open3D's raycasting scene and its bounding
+    volume hierarchy built once (~15-20 ms for a 27k-triangle body), each :meth:`__call__` then only searches."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        import threading
+
+        import open3d as o3d
+
+        self.V, self.F = V, F
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+        self._lock = threading.Lock()
+        self._ready = False
+
+    def __call__(self, query: np.ndarray):
+        """(points, triangle ids, barycentric) of the closest surface point of each query (m, 3)."""
+        import open3d as o3d
+
+        q = o3d.core.Tensor(np.asarray(query).astype(np.float32))
+        if not self._ready:
+            with self._lock:  # the first query builds the hierarchy: once, whichever thread asks first
+                ans = self._scene.compute_closest_points(q)
+                self._ready = True
+        else:
+            ans = self._scene.compute_closest_points(q)
+        tri = ans["primitive_ids"].numpy().astype(np.int64)
+        uv = ans["primitive_uvs"].numpy().astype(np.float64)
+        bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        bary = np.clip(bary, 0, 1)
+        bary /= bary.sum(1, keepdims=True)
+        pts = np.einsum("nk,nkd->nd", bary, self.V[self.F[tri]])
+        return pts, tri, bary
+
+
 def closest_on_mesh(V: np.ndarray, F: np.ndarray, query: np.ndarray):
     """Closest point of a mesh for each query: (points, triangle ids, barycentric) via Open3D's raycasting scene."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    ans = scene.compute_closest_points(o3d.core.Tensor(query.astype(np.float32)))
-    tri = ans["primitive_ids"].numpy().astype(np.int64)
-    uv = ans["primitive_uvs"].numpy().astype(np.float64)
-    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
-    bary = np.clip(bary, 0, 1)
-    bary /= bary.sum(1, keepdims=True)
-    pts = np.einsum("nk,nkd->nd", bary, V[F[tri]])
-    return pts, tri, bary
+    return ClosestOnMesh(V, F)(query)
 
 
 def bary_weights(W: sp.csr_matrix, F: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> sp.csr_matrix:

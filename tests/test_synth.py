@@ -118,3 +118,25 @@ def test_bad_arguments(gen, tmp_path):
         generate(0, tmp_path)
     with pytest.raises(ValueError, match="kind"):
         generate(1, tmp_path, kinds=["blob"])
+
+
+def test_closest_on_mesh_object_answers_many_queries_alike(tpl):
+    """ClosestOnMesh builds the search once: its answers, asked repeatedly and from two threads at once (the first
+    query builds the hierarchy under a lock), are the one-shot function's, and lie on the mesh."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from o3dskin.synth import ClosestOnMesh, closest_on_mesh
+
+    V, F = tpl.vertices, tpl.faces
+    rng = np.random.default_rng(2)
+    qs = [V[rng.choice(len(V), 500)] + rng.normal(0, 0.02, (500, 3)) for _ in range(4)]
+    surface = ClosestOnMesh(V, F)
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(surface, qs))
+    for q, (p, tri, bary) in zip(qs, got):
+        p0, tri0, bary0 = closest_on_mesh(V, F, q)
+        assert np.array_equal(tri, tri0) and np.array_equal(bary, bary0) and np.array_equal(p, p0)
+        assert np.allclose(bary.sum(1), 1.0) and np.all(bary >= 0)
+        # no vertex is nearer than the closest surface point (float32 search: to 1e-5)
+        dv = np.linalg.norm(q[:, None, :] - V[F[tri]], axis=2).min(1)
+        assert np.all(np.linalg.norm(p - q, axis=1) <= dv + 1e-5)
