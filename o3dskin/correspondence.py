@@ -610,19 +610,30 @@ def _clear_gain(d: np.ndarray) -> bool:
     return bool(len(d) and d.mean() > max(_HAND_MARGIN, 2.0 * d.std() / np.sqrt(len(d))))
 
 
+_WINDOW_MARGIN = 0.02  # (m) beyond the steps' largest pair distance: what a held vertex may move in a limb's refit
+
+
 def _refit_limb(base, T, Tn, tv, Rw, trans, lam_bones, steps):
     """A copy of registration ``base`` fitted to target points ``T`` (normals ``Tn``) and template vertices ``tv``
     only, the bones whose ``lam_bones`` is large and the translation held still, over ``steps`` ((max distance,
-    min cosine, both ways) each); returns (world rotations, posed points)."""
-    r = base.copy()
+    min cosine, both ways) each); returns (world rotations, posed points).
+
+    The copy is a :meth:`~o3dskin.fitting.LBSRegistration.window` of the vertices that can take part: those the
+    free bones move, and those within the largest pair distance (plus _WINDOW_MARGIN for the held bones' small
+    moves) of a target point — a nearer one is no vertex's pair. The same steps at a fraction of the cost."""
+    tree = cKDTree(T)
+    free = np.flatnonzero(np.asarray(lam_bones) < 1e3)
+    moving = np.asarray(base.W[: base.ns][:, free].sum(1)).ravel() > 0
+    reach = max(st[0] for st in steps) + _WINDOW_MARGIN
+    d = tree.query(base.posed(Rw, trans)[0][: base.ns], distance_upper_bound=reach, workers=1)[0]
+    r = base.window(np.flatnonzero(moving | (d <= reach)) if len(free) else np.arange(base.ns), tv)
     r.T, r.Tn = T, Tn
-    r.tree_T = cKDTree(T)
-    r.tsel = tv
+    r.tree_T = tree
     R, t2 = Rw, trans
     for max_d, cmin, both in steps:
         R, t2, _ = r.step(R, t2, max_d, cmin, lam_pose=_LAM_POSE_FINAL, both_ways=both, lam_bones=lam_bones,
                           lam_trans=1e6)
-    return R, r.posed(R, t2)[0]
+    return R, base.posed(R, t2)[0]
 
 
 def _beats_registered(q: np.ndarray, e0: np.ndarray, q0: np.ndarray) -> bool:

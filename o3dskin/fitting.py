@@ -272,6 +272,7 @@ class LBSRegistration:
                                  shape=(len(self.V), nF))
         self._corners = tuple(np.ascontiguousarray(self.F[:, i]) for i in range(3))
         self._rest_key = None  # (basis, coefficients, rest vertices) of the last rest shape built
+        self._frozen_joints = None  # a window's rest joints (its shape frozen)
         # (contiguous: a column slice of a basis makes every product with it several times slower)
         self.Phi = None if shape_basis is None else np.ascontiguousarray(shape_basis, float)
         self.evals = shape_evals
@@ -324,6 +325,45 @@ class LBSRegistration:
         other.b = None if self.b is None else self.b.copy()
         return other
 
+    def window(self, keep: np.ndarray, tsel: np.ndarray) -> "LBSRegistration":
+        """A copy restricted to the surface vertices ``keep``: it poses only them and the other corners of their
+        faces, draws its closest-point pairs from ``keep`` (template -> target: from ``tsel``, a subset of
+        ``keep``), and has its rest shape, scale and joints frozen as they are (no shape, body-shape or scale
+        solve). For refits of one limb, where a step over the whole template is mostly wasted: every vertex that
+        can pair with the target points (within the steps' largest pair distance of them) must be in ``keep``;
+        the pairs, the posed points and the normal equations are then those of the whole registration."""
+        import copy
+
+        keep = np.unique(np.asarray(keep, np.int64))
+        inside = np.zeros(self.ns, bool)
+        inside[keep] = True
+        if not np.all(inside[np.asarray(tsel, np.int64)]):
+            raise ValueError("window: tsel must be a subset of keep")
+        fsel = np.flatnonzero(inside[self.F].any(1))  # every face around a kept vertex: exact vertex normals
+        corners = np.unique(self.F[fsel])
+        ids = np.concatenate([keep, corners[~inside[corners]]])  # the kept vertices first: ``ns`` of them
+        local = np.full(len(self.V), -1, np.int64)
+        local[ids] = np.arange(len(ids))
+        other = copy.copy(self)
+        other._frozen_joints = self.rest_joints().copy()
+        other.V = self._rest()[ids].copy()
+        other.W = self.W[ids]
+        other.S = self.S[ids]
+        other._Sd = np.ascontiguousarray(self._Sd[ids])
+        dense, groups, overlaps = self._groups  # the same blocks (each limb's points taken among ``ids``)
+        other._groups = (dense, [(b, m[ids]) for b, m in groups], overlaps)
+        other.F = local[self.F[fsel]]
+        other.ns = len(keep)
+        nF = len(other.F)
+        other._vf = sp.csr_matrix((np.ones(3 * nF), (other.F.T.ravel(), np.tile(np.arange(nF), 3))),
+                                  shape=(len(ids), nF))
+        other._corners = tuple(np.ascontiguousarray(other.F[:, i]) for i in range(3))
+        other.Phi = other.c = other.JPhi = other.Bm = other.b = other.BmJ = other._BmJ_cb = None
+        other._rest_key = None
+        other.tsel = local[np.asarray(tsel, np.int64)]
+        other.window_ids = ids
+        return other
+
     def state(self) -> dict:
         """What a fit changes (shape coefficients, body-shape coefficients, scale) and which sample it drew its
         pairs from: small, picklable; :meth:`with_state` rebuilds the registration from it."""
@@ -365,6 +405,8 @@ class LBSRegistration:
 
     def rest_joints(self) -> np.ndarray:
         """The rest joints of the (possibly shape-adapted) template."""
+        if self._frozen_joints is not None:  # (a :meth:`window`)
+            return self._frozen_joints
         J = self.skel.heads
         if self.c is not None and self.JPhi is not None:
             J = J + self.JPhi @ self.c

@@ -280,3 +280,51 @@ def test_block_sparse_normal_equations_are_the_dense_ones():
         assert A.shape == A0.shape and np.abs(A0).max() > 0
         np.testing.assert_allclose(A, A0, rtol=0, atol=1e-12 * np.abs(A0).max())
         np.testing.assert_allclose(g, g0, rtol=0, atol=1e-12 * np.abs(g0).max())
+
+
+def test_a_window_steps_like_the_whole_registration():
+    """LBSRegistration.window (a limb's refit): with every vertex within the pair distance of the target points
+    kept, the steps are the whole registration's (same pairs, posed points, normal equations), its shape frozen;
+    tsel outside keep is refused."""
+    import pytest
+
+    from o3dskin.geometry import vertex_normals
+    from o3dskin.posing import bone_parts
+
+    tpl, reg, Rw, rng = _setup(True)
+    reg.c[:] = rng.normal(scale=0.5, size=reg.c.shape)
+    reg.scale = 1.05
+    trans = np.array([0.0, 0.05, 0.0])
+    P0 = reg.posed(Rw, trans)[0][: reg.ns]
+    parts = bone_parts(tpl.skeleton)
+    hand = np.flatnonzero(parts == "hand_l")
+    tv = np.flatnonzero(np.asarray(tpl.weights[:, hand].sum(1)).ravel() > 0.5)
+    wrist = P0[tv].mean(0)
+    T = P0[np.linalg.norm(P0 - wrist, axis=1) < 0.12] + rng.normal(scale=0.004, size=(1, 3))
+    lam_bones = np.full(tpl.skeleton.n_bones, 1e6)
+    lam_bones[hand] = 1.0
+    out = []
+    for windowed in (False, True):
+        if windowed:
+            near = np.linalg.norm(P0[:, None, :] - T[None, ::7, :], axis=2).min(1) < 0.2
+            r = reg.window(np.flatnonzero(near | np.isin(np.arange(reg.ns), tv)), tv)
+            assert r.ns < reg.ns / 4 and np.array_equal(r.rest_joints(), reg.rest_joints())
+        else:
+            r = reg.copy()
+            r.tsel = tv
+        r.T, r.Tn = T, vertex_normals(P0, tpl.faces)[np.linalg.norm(P0 - wrist, axis=1) < 0.12]
+        from scipy.spatial import cKDTree
+
+        r.tree_T = cKDTree(T)
+        R2, t2 = Rw.copy(), trans
+        R2[hand] = axis_angle_to_matrix(np.array([0.0, 0.0, 0.3])) @ R2[hand]
+        for max_d in (0.03, 0.02):
+            R2, t2, rms = r.step(R2, t2, max_d, 0.5, lam_pose=3e-5, lam_bones=lam_bones, lam_trans=1e6)
+        out.append((R2, t2, rms))
+    (R1, t1, e1), (R2, t2, e2) = out
+    assert np.abs(R1[hand] - Rw[hand]).max() > 1e-3  # the hand moved back
+    np.testing.assert_allclose(R2, R1, atol=1e-12)
+    np.testing.assert_allclose(t2, t1, atol=1e-12)
+    assert abs(e1 - e2) < 1e-12
+    with pytest.raises(ValueError, match="tsel"):
+        reg.window(tv[:10], tv)
