@@ -423,24 +423,26 @@ def _one_line(e: BaseException) -> str:
 
 
 def _import_open3d_deferring_dash() -> None:
-    """Import Open3D with its plotly viewer's Dash import deferred.
+    """Import Open3D with its plotly viewer's imports (Dash, plotly) deferred.
 
-    ``import open3d`` imports Dash (web-app framework of ``o3d.visualization.draw_plotly``) unconditionally:
-    ~0.25 s of a command's start-up, spent on a viewer no command uses. While Open3D imports, ``dash`` is a
-    stand-in whose three names (``html``, ``dcc``, ``Dash``, all Open3D takes) resolve to the real Dash on first
-    use; the stand-in is then removed, so any later ``import dash`` gets the real package.
+    ``import open3d`` imports Dash (web-app framework of ``o3d.visualization.draw_plotly``) and plotly
+    unconditionally: ~0.25 s and ~0.04 s of a command's start-up, spent on a viewer no command uses. While Open3D
+    imports, ``dash`` and ``plotly.graph_objects`` are stand-ins whose names (``html``, ``dcc``, ``Dash``; any of
+    plotly's figure classes) resolve to the real packages on first use; the stand-ins are then removed, so any
+    later ``import dash`` or ``import plotly`` gets the real package.
     """
-    if "open3d" in sys.modules or "dash" in sys.modules:
+    if any(m in sys.modules for m in ("open3d", "dash", "plotly")):
         return
     import importlib
     import types
 
     class _Deferred:
-        def __init__(self, name: str):
-            self._name = name
+        def __init__(self, module: str, name: str | None = None):
+            self._module, self._name = module, name
 
         def _target(self):
-            return getattr(importlib.import_module("dash"), self._name)
+            m = importlib.import_module(self._module)
+            return m if self._name is None else getattr(m, self._name)
 
         def __getattr__(self, attr):
             return getattr(self._target(), attr)
@@ -448,16 +450,20 @@ def _import_open3d_deferring_dash() -> None:
         def __call__(self, *args, **kwargs):
             return self._target()(*args, **kwargs)
 
-    stub = types.ModuleType("dash")
-    stub.html, stub.dcc, stub.Dash = _Deferred("html"), _Deferred("dcc"), _Deferred("Dash")
-    sys.modules["dash"] = stub
+    dash = types.ModuleType("dash")
+    dash.html, dash.dcc, dash.Dash = _Deferred("dash", "html"), _Deferred("dash", "dcc"), _Deferred("dash", "Dash")
+    plotly = types.ModuleType("plotly")
+    plotly.graph_objects = _Deferred("plotly.graph_objects")
+    stubs = {"dash": dash, "plotly": plotly, "plotly.graph_objects": plotly.graph_objects}
+    sys.modules.update(stubs)
     try:
         import open3d  # noqa: F401
     except ImportError:
         pass  # reported by the command that needs it
     finally:
-        if sys.modules.get("dash") is stub:
-            del sys.modules["dash"]
+        for name, stub in stubs.items():
+            if sys.modules.get(name) is stub:
+                del sys.modules[name]
 
 
 def main(argv=None) -> int:

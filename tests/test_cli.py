@@ -411,13 +411,13 @@ def test_demo_end_to_end(tmp_path):
 
 
 def test_open3d_import_defers_dash():
-    """The CLI imports Open3D without Dash (its plotly viewer's web framework); the plotly viewer still works and
-    a later ``import dash`` gets the real package."""
+    """The CLI imports Open3D without Dash and plotly (its plotly viewer's); the plotly viewer still works and a
+    later ``import dash`` or ``import plotly`` gets the real package."""
     code = (
         "import sys\n"
         "from o3dskin.cli import _import_open3d_deferring_dash as f\n"
         "f()\n"
-        "assert 'open3d' in sys.modules and 'dash' not in sys.modules\n"
+        "assert 'open3d' in sys.modules and 'dash' not in sys.modules and 'plotly' not in sys.modules\n"
         "import numpy as np, open3d as o3d\n"
         "pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).random((20, 3))))\n"
         "fig = o3d.visualization.get_plotly_fig([pc])\n"
@@ -425,6 +425,8 @@ def test_open3d_import_defers_dash():
         "import dash\n"
         "dp = sys.modules['open3d.visualization.draw_plotly']\n"
         "assert dp.html._target() is dash.html and hasattr(dash, 'Dash') and dash.__file__\n"
+        "import plotly.graph_objects as go\n"
+        "assert dp.go._target() is go and isinstance(fig, go.Figure) and go.__file__\n"
         "print('ok')\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
