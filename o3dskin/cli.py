@@ -153,18 +153,60 @@ def _motion(rig, args, template=None):
 
 
 # ------------------------------------------------------------------------------------------------ commands
+def _rig_ahead(a):
+    """Before Open3D is imported: a point-cloud target NumPy can read (a plain binary .ply, .npy, .npz) is read
+    and its cleaning started in a forked process, so that it overlaps Open3D's import and the template's loading
+    (~0.5-0.8 s each for a 60k-point cloud). Returns (the scaled input, the cleaning under way) or None where this
+    does not apply (meshes, other files, no fork here, anything unexpected: :func:`cmd_rig` then does it all, in
+    order, with its own errors)."""
+    try:
+        target = Path(a.target)
+        ext = target.suffix.lower()
+        if ext not in (".ply", ".npy", ".npz") or not target.is_file() or \
+                (a.scale is not None and not (math.isfinite(a.scale) and a.scale > 0)):
+            return None
+        from functools import partial
+
+        from ._parallel import fork_allowed, fork_call
+        from .geometry import Shape, clean, load_geometry, read_ply_points
+
+        if not fork_allowed():
+            return None
+        if ext == ".ply":
+            fast = read_ply_points(target)
+            if fast is None:
+                return None
+            raw = Shape(fast[0], None, normals=fast[1], colors=fast[2], name=target.name)
+            raw.report["source"] = str(target)
+        else:
+            raw = load_geometry(target)
+        if raw.is_mesh:
+            return None
+        if a.scale is not None:
+            raw = raw.copy()
+            raw.points = raw.points * float(a.scale)
+        return raw, fork_call(partial(clean, raw))
+    except Exception:  # noqa: BLE001 - the ordinary path reports any problem
+        return None
+
+
 def cmd_rig(a) -> int:
     target = _input_file(a.target, "target")
     out = _output_file(a.out, RIG_OUTPUTS)
     if a.landmarks is not None:
         _input_file(a.landmarks, "landmarks file")
+    ahead = getattr(a, "started", None)  # (the input read and its cleaning under way: _rig_ahead)
     tpl = _template(a.template, a.rig)
-    shape = _load_target(target)
-    if a.scale is not None:
-        if not (math.isfinite(a.scale) and a.scale > 0):
-            raise CLIError(f"--scale {a.scale}: expected a positive number (0.001 for millimetres)")
-        shape = shape.copy()
-        shape.points = shape.points * float(a.scale)
+    if ahead is not None:
+        shape, cleaning = ahead
+    else:
+        cleaning = None
+        shape = _load_target(target)
+        if a.scale is not None:
+            if not (math.isfinite(a.scale) and a.scale > 0):
+                raise CLIError(f"--scale {a.scale}: expected a positive number (0.001 for millimetres)")
+            shape = shape.copy()
+            shape.points = shape.points * float(a.scale)
     try:
         from .rig import rig as rig_fn
     except ImportError:
@@ -176,7 +218,7 @@ def cmd_rig(a) -> int:
             warnings.simplefilter("always", UserWarning)
             r = rig_fn(shape, tpl, method=a.method, landmarks=a.landmarks, seed=a.seed, progress=bar,
                        skeleton_method=a.skeleton, shared_topology=not a.ignore_topology,
-                       hand_search=a.hand_search)
+                       hand_search=a.hand_search, cleaned=None if cleaning is None else cleaning.result())
     except ValueError as e:
         msg = _one_line(e)
         if "pass scale=" in msg:  # the units check: say it the command line's way
@@ -362,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "scan in millimetres, 0.01 for centimetres); the rig is written in metres")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", "-o", required=True, help="output rig: .npz or .glb")
-    r.set_defaults(func=cmd_rig)
+    r.set_defaults(func=cmd_rig, ahead=_rig_ahead)
 
     an = sub.add_parser("animate", help="play a motion on a rigged target and write .glb/.npz/.gif/.mp4",
                         description="Play CLIP on RIG. Outputs: .glb (rigged glTF with the animation), .npz "
@@ -472,6 +514,7 @@ def main(argv=None) -> int:
     if not getattr(a, "func", None):
         parser.print_help()
         return 2
+    a.started = a.ahead(a) if getattr(a, "ahead", None) else None  # (work that can overlap the imports)
     _import_open3d_deferring_dash()
     if a.traceback:
         return int(a.func(a) or 0)

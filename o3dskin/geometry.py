@@ -236,6 +236,73 @@ def _fan_triangulate(flat: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.stack([flat[first], flat[first + j], flat[first + j + 1]], axis=1)
 
 
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_ply_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+    """(points, normals or None, colours in [0, 1] or None) of a binary little-endian PLY point cloud — one
+    ``vertex`` element of scalar properties with ``x y z`` (optional ``nx ny nz``, ``red green blue``), any other
+    element empty — read with NumPy alone (no Open3D import: the command line starts cleaning a point cloud while
+    Open3D loads). None for anything else (meshes, ASCII, big-endian, list properties): the caller reads those
+    with Open3D. The same arrays as Open3D's ``read_point_cloud``."""
+    try:
+        with open(path, "rb") as fh:
+            if fh.readline().strip() != b"ply":
+                return None
+            fmt, elements = None, []
+            for _ in range(10_000):
+                line = fh.readline()
+                if not line:
+                    return None
+                words = line.decode("ascii", errors="replace").split()
+                if not words or words[0] in ("comment", "obj_info"):
+                    continue
+                if words[0] == "format":
+                    fmt = words[1:2]
+                elif words[0] == "element" and len(words) == 3:
+                    elements.append((words[1], int(words[2]), []))
+                elif words[0] == "property" and elements:
+                    if len(elements) > 1:  # (another element's: it must be empty, whatever its properties)
+                        continue
+                    if len(words) != 3 or words[1] not in _PLY_TYPES:
+                        return None  # (a list property of the vertices, or an unknown type)
+                    elements[-1][2].append((words[2], "<" + _PLY_TYPES[words[1]]))
+                elif words[0] == "end_header":
+                    break
+                else:
+                    return None
+            else:
+                return None
+            if fmt != ["binary_little_endian"] or not elements or elements[0][0] != "vertex" \
+                    or any(count for _, count, _ in elements[1:]):
+                return None
+            _, n, props = elements[0]
+            names = [nm for nm, _ in props]
+            if len(set(names)) != len(names) or not {"x", "y", "z"} <= set(names) or n <= 0:
+                return None
+            dt = np.dtype(props)
+            data = np.fromfile(fh, dtype=dt, count=n)
+    except (OSError, ValueError):
+        return None
+    if len(data) != n:
+        return None
+    points = np.stack([data[c].astype(np.float64) for c in "xyz"], axis=1)
+    normals = np.stack([data[c].astype(np.float64) for c in ("nx", "ny", "nz")], axis=1) \
+        if {"nx", "ny", "nz"} <= set(names) else None
+    colors = None
+    if {"red", "green", "blue"} <= set(names):
+        kinds = {dt[c].str for c in ("red", "green", "blue")}
+        if kinds == {"|u1"}:
+            colors = np.stack([data[c] for c in ("red", "green", "blue")], axis=1) / 255.0
+        elif kinds <= {"<f4", "<f8"}:
+            colors = np.stack([data[c].astype(np.float64) for c in ("red", "green", "blue")], axis=1)
+        else:
+            return None  # (16-bit colours: Open3D's scaling)
+    return points, normals, colors
+
+
 def _read_obj(p: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Minimal Wavefront OBJ reader keeping the file's vertex order: ``v`` (with optional colours) and
     ``f`` lines (polygons fan-triangulated, ``v/vt/vn`` and negative indices accepted)."""
@@ -289,7 +356,7 @@ def load_geometry(path: str | os.PathLike) -> Shape:
     """Read a mesh or point cloud file into a (not yet cleaned) :class:`Shape`.
 
     Supported: ``.ply .off .stl`` (Open3D ``read_triangle_mesh``; a file without triangles is read
-    as a point cloud), ``.glb .gltf`` (Open3D, else :func:`o3dskin.gltf.read_rigged_glb` for skinned files: the
+    as a point cloud — a plain binary one by :func:`read_ply_points`, NumPy alone, the same arrays), ``.glb .gltf`` (Open3D, else :func:`o3dskin.gltf.read_rigged_glb` for skinned files: the
     mesh in its bind pose), ``.obj`` (own reader: keeps the file's vertex order, fan-triangulates
     quads/polygons), ``.pcd .xyz .xyzn .xyzrgb .pts`` (``read_point_cloud``), ``.npy`` ((n, 3) points) and ``.npz`` (``points`` or ``vertices``, optional ``faces``, optional ``normals``).
     Coordinates are expected in metres (see :func:`clean`'s ``scale``).
@@ -331,6 +398,12 @@ def load_geometry(path: str | os.PathLike) -> Shape:
         shape.report["source"] = str(p)
         return shape
 
+    if ext == ".ply":
+        fast = read_ply_points(p)  # a plain point cloud: NumPy reads it, Open3D need not be imported
+        if fast is not None:
+            shape = Shape(fast[0], None, normals=fast[1], colors=fast[2], name=name)
+            shape.report["source"] = str(p)
+            return shape
     import open3d as o3d
     points = normals = colors = None
     faces = None

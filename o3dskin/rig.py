@@ -208,7 +208,7 @@ def skeleton_joints(template, shape, corr, method: str = "auto") -> np.ndarray:
 
 def rig(target, template=None, *, method: str = "refined", landmarks=None, seed: int = 0, progress=None,
         rest_mode: str = "schedule", skeleton_method: str = "auto", shared_topology: bool = True,
-        hand_search: bool = True) -> RiggedTarget:
+        hand_search: bool = True, cleaned=None) -> RiggedTarget:
     """Rig ``target`` (a path, an Open3D mesh / point cloud, an (n, 3) array, (points, faces), a Shape) with
     ``template`` (default: the embedded MakeHuman body with the game_engine rig).
 
@@ -222,6 +222,8 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     (default on here, off in :func:`o3dskin.correspondence.correspond`): each registered hand tried turned about
     its wrist and kept turned where the target says so (better hands and fingers on scans; ~0.3-0.6 s), and
     an arm that leaves the target near its shoulder unexplained posed afresh.
+    ``cleaned``: ``target`` already cleaned (:func:`o3dskin.geometry.clean` of it, defaults), e.g. while other
+    start-up work ran (the command line cleans a point cloud in a forked process while Open3D loads).
     ``progress(stage_index, n_stages, name)`` is called between stages. An automatic correspondence whose
     registered template explains the target poorly (:attr:`o3dskin.correspondence.Correspondence.reliable`),
     or one whose head, arm or leg it explains poorly (``doubtful_parts``), raises an
@@ -229,7 +231,7 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
     """
     from .basis import _blas_single_thread
     from .correspondence import DOUBTFUL_PART_CONFIDENCE, RELIABLE_CONFIDENCE, correspond
-    from .geometry import as_shape, clean, load_geometry
+    from .geometry import Shape, as_shape, clean, load_geometry
     from .restpose import recover_rest_pose, scaled_rest_joints, unpose
     from .skeleton_transfer import surface_markers
     from .template import Template, load_template
@@ -250,7 +252,14 @@ def rig(target, template=None, *, method: str = "refined", landmarks=None, seed:
         raw = load_geometry(target)
     else:
         raw = as_shape(target)
-    shape = clean(raw)
+    if cleaned is None:
+        shape = clean(raw)
+    else:
+        shape = cleaned
+        im = getattr(shape, "index_map", None)
+        if not isinstance(shape, Shape) or shape.normals is None or im is None or \
+                (len(im) and int(np.max(im)) >= raw.n_points) or shape.is_mesh != raw.is_mesh:
+            raise ValueError("cleaned: expected o3dskin.geometry.clean(target) (a cleaned Shape of this target)")
     step(1)
     corr = correspond(tpl, shape, landmarks=landmarks, seed=seed, shared_topology=shared_topology,
                       hand_search=hand_search)

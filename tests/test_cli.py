@@ -47,12 +47,16 @@ def files(tmp_path_factory, case_rig):
 @pytest.fixture
 def fake_rig(monkeypatch, case_rig):
     """``o3dskin.rig.rig`` replaced by the ground truth (the CLI wiring is under test, not the rigging)."""
-    calls = []
+    class Calls(list):
+        pass
+
+    calls = Calls()
 
     def fake(target, template=None, *, method="refined", landmarks=None, seed=0, progress=None,
-             skeleton_method="auto", shared_topology=True, hand_search=True):
+             skeleton_method="auto", shared_topology=True, hand_search=True, cleaned=None):
         calls.append(dict(n=target.n_points, template=template.name, method=method, landmarks=landmarks, seed=seed,
                           skeleton=skeleton_method, shared_topology=shared_topology, hand_search=hand_search))
+        fake.cleaned.append((target, cleaned))
         if progress is not None:
             progress("weights", 1, 2)
             progress("weights", 2, 2)
@@ -60,7 +64,9 @@ def fake_rig(monkeypatch, case_rig):
         assert target.n_points == rig.n_points
         return rig
 
+    fake.cleaned = []
     monkeypatch.setattr(o3dskin.rig, "rig", fake, raising=False)
+    calls.fake = fake
     return calls
 
 
@@ -102,6 +108,34 @@ def test_rig_to_npz_and_glb(capsys, files, tmp_path, fake_rig):
     assert fake_rig[-1]["template"] == "makehuman/cmu_mb" and fake_rig[-1]["skeleton"] == "registration"
     assert fake_rig[-1]["shared_topology"] is False and fake_rig[-1]["hand_search"] is False
     assert load_rig(tmp_path / "r.glb").n_points == 2500
+
+
+def test_rig_cleans_a_point_cloud_while_open3d_loads(capsys, files, tmp_path, fake_rig, monkeypatch):
+    """A point-cloud target NumPy reads is cleaned in a forked process started before Open3D's import: rig() gets
+    exactly clean(target) (with --scale applied first); a mesh, or no fork allowed, takes the ordinary path."""
+    from o3dskin._parallel import fork_allowed
+    from o3dskin.geometry import clean
+    from o3dskin.template import load_template
+
+    if not fork_allowed():
+        pytest.skip("no fork here")
+    code, out, err = run(capsys, "rig", files / "target.ply", "-o", tmp_path / "r.npz", "--scale", "1.0")
+    assert code == 0, err
+    target, cleaned = fake_rig.fake.cleaned[-1]
+    assert cleaned is not None and not target.is_mesh
+    ref = clean(target)
+    for k in ("points", "normals", "index_map"):
+        assert np.array_equal(getattr(cleaned, k), getattr(ref, k)), k
+    # a mesh: read and cleaned in order, by rig() itself
+    from o3dskin.synth import _write_ply
+
+    tpl = load_template()
+    _write_ply(tmp_path / "mesh.ply", tpl.vertices, tpl.faces)
+    run(capsys, "rig", tmp_path / "mesh.ply", "-o", tmp_path / "m.npz")  # (the fake's rig does not fit it)
+    assert fake_rig.fake.cleaned[-1][1] is None and fake_rig.fake.cleaned[-1][0].is_mesh
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    run(capsys, "rig", files / "target.ply", "-o", tmp_path / "r2.npz")
+    assert fake_rig.fake.cleaned[-1][1] is None
 
 
 def test_rig_errors(capsys, files, tmp_path, fake_rig):

@@ -574,3 +574,78 @@ def test_orient_normals_rejects_bad_input():
         orient_normals(p, p, nb + 50)
     with pytest.raises(GeometryError, match="points must be"):
         orient_normals(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2), int))
+
+
+def test_ply_point_clouds_read_without_open3d_like_open3d(tmp_path):
+    """read_ply_points (NumPy only) gives Open3D's arrays for binary point clouds — double or float coordinates,
+    normals, 8-bit or float colours — and declines what it does not read (ASCII, meshes, list properties, 16-bit
+    colours), which load_geometry then reads with Open3D."""
+    import open3d as o3d
+
+    from o3dskin.geometry import load_geometry, read_ply_points
+
+    rng = np.random.default_rng(4)
+    P, N, C = rng.random((500, 3)), rng.normal(size=(500, 3)), rng.random((500, 3))
+    for normals in (False, True):
+        for colors in (False, True):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+            if normals:
+                pc.normals = o3d.utility.Vector3dVector(N)
+            if colors:
+                pc.colors = o3d.utility.Vector3dVector(C)
+            f = tmp_path / f"c{normals:d}{colors:d}.ply"
+            o3d.io.write_point_cloud(str(f), pc)
+            ref = o3d.io.read_point_cloud(str(f))
+            pts, nrm, col = read_ply_points(f)
+            assert np.array_equal(pts, np.asarray(ref.points))
+            assert (nrm is None) != normals and (col is None) != colors
+            if normals:
+                assert np.array_equal(nrm, np.asarray(ref.normals))
+            if colors:
+                assert np.array_equal(col, np.asarray(ref.colors))
+            sh = load_geometry(f)
+            assert not sh.is_mesh and np.array_equal(sh.points, pts)
+            o3d.io.write_point_cloud(str(tmp_path / "a.ply"), pc, write_ascii=True)
+            assert read_ply_points(tmp_path / "a.ply") is None
+            ref_a = o3d.io.read_point_cloud(str(tmp_path / "a.ply"))
+            assert np.array_equal(load_geometry(tmp_path / "a.ply").points, np.asarray(ref_a.points))
+
+    def write(name, header, body):
+        (tmp_path / name).write_bytes(("ply\nformat binary_little_endian 1.0\n" + header + "end_header\n").encode()
+                                      + body)
+        return tmp_path / name
+
+    f32 = np.array([[0.5, 1.5, 2.5], [3.0, 4.0, 5.0]], "<f4")
+    f = write("f32.ply", "element vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+              "element face 0\nproperty list uchar int vertex_indices\n", f32.tobytes())
+    assert np.array_equal(read_ply_points(f)[0], f32.astype(np.float64))
+    assert np.array_equal(read_ply_points(f)[0], np.asarray(o3d.io.read_point_cloud(str(f)).points))
+    f = write("mesh.ply", "element vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+              "element face 1\nproperty list uchar int vertex_indices\n", f32.tobytes() + b"\x03" + b"\0" * 12)
+    assert read_ply_points(f) is None
+    rgb16 = np.zeros(2, [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "<u2"), ("green", "<u2"), ("blue", "<u2")])
+    f = write("c16.ply", "element vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+              "property ushort red\nproperty ushort green\nproperty ushort blue\n", rgb16.tobytes())
+    assert read_ply_points(f) is None
+    f = write("short.ply", "element vertex 5\nproperty float x\nproperty float y\nproperty float z\n", f32.tobytes())
+    assert read_ply_points(f) is None  # (truncated: fewer points than announced)
+
+
+def test_rig_accepts_the_target_already_cleaned(tpl):
+    """rig(target, cleaned=clean(target)) is rig(target); a cleaned Shape of another target is refused."""
+    from o3dskin.geometry import as_shape, clean
+    from o3dskin.rig import rig
+    from o3dskin.synth import Generator
+
+    c = Generator(0).case(0, kind="cloud", n_points=2500, noise=0.0, holes=0)
+    raw = as_shape(c.points)
+    a = rig(raw, tpl, hand_search=False)
+    b = rig(raw, tpl, hand_search=False, cleaned=clean(raw))
+    for k in ("weights", "joints", "rest_points", "pose", "trans", "template_points", "confidence"):
+        x, y = getattr(a, k), getattr(b, k)
+        x, y = (x.toarray(), y.toarray()) if hasattr(x, "toarray") else (x, y)
+        assert np.array_equal(x, y), k
+    with pytest.raises(ValueError, match="cleaned"):
+        rig(raw, tpl, cleaned=clean(as_shape(c.points[:1000])).points)
+    with pytest.raises(ValueError, match="cleaned"):
+        rig(as_shape(c.points[:1000]), tpl, cleaned=clean(raw))
