@@ -168,19 +168,12 @@ def _rig_ahead(a):
         from functools import partial
 
         from ._parallel import fork_allowed, fork_call
-        from .geometry import Shape, clean, load_geometry, read_ply_points
+        from .geometry import clean, load_geometry
 
         if not fork_allowed():
             return None
-        if ext == ".ply":
-            fast = read_ply_points(target)
-            if fast is None:
-                return None
-            raw = Shape(fast[0], None, normals=fast[1], colors=fast[2], name=target.name)
-            raw.report["source"] = str(target)
-        else:
-            raw = load_geometry(target)
-        if raw.is_mesh:
+        raw = load_geometry(target, without_open3d=True)
+        if raw is None or raw.is_mesh:
             return None
         if a.scale is not None:
             raw = raw.copy()

@@ -361,7 +361,6 @@ class LBSRegistration:
         other.Phi = other.c = other.JPhi = other.Bm = other.b = other.BmJ = other._BmJ_cb = None
         other._rest_key = None
         other.tsel = local[np.asarray(tsel, np.int64)]
-        other.window_ids = ids
         return other
 
     def state(self) -> dict:

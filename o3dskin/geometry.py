@@ -352,8 +352,11 @@ def _read_gltf(p: Path):
     return np.asarray(g.vertices), np.asarray(g.faces, np.int64).reshape(-1, 3)
 
 
-def load_geometry(path: str | os.PathLike) -> Shape:
+def load_geometry(path: str | os.PathLike, *, without_open3d: bool = False) -> Shape | None:
     """Read a mesh or point cloud file into a (not yet cleaned) :class:`Shape`.
+
+    ``without_open3d=True``: only what NumPy alone reads (``.npy``, ``.npz``, a plain binary point-cloud ``.ply``);
+    None, without importing Open3D, for any other file.
 
     Supported: ``.ply .off .stl`` (Open3D ``read_triangle_mesh``; a file without triangles is read
     as a point cloud — a plain binary one by :func:`read_ply_points`, NumPy alone, the same arrays), ``.glb .gltf`` (Open3D, else :func:`o3dskin.gltf.read_rigged_glb` for skinned files: the
@@ -404,6 +407,8 @@ def load_geometry(path: str | os.PathLike) -> Shape:
             shape = Shape(fast[0], None, normals=fast[1], colors=fast[2], name=name)
             shape.report["source"] = str(p)
             return shape
+    if without_open3d:
+        return None
     import open3d as o3d
     points = normals = colors = None
     faces = None

@@ -607,6 +607,8 @@ def test_ply_point_clouds_read_without_open3d_like_open3d(tmp_path):
             assert not sh.is_mesh and np.array_equal(sh.points, pts)
             o3d.io.write_point_cloud(str(tmp_path / "a.ply"), pc, write_ascii=True)
             assert read_ply_points(tmp_path / "a.ply") is None
+            assert load_geometry(tmp_path / "a.ply", without_open3d=True) is None
+            assert np.array_equal(load_geometry(f, without_open3d=True).points, pts)
             ref_a = o3d.io.read_point_cloud(str(tmp_path / "a.ply"))
             assert np.array_equal(load_geometry(tmp_path / "a.ply").points, np.asarray(ref_a.points))
 
