@@ -508,6 +508,14 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     a.started = a.ahead(a) if getattr(a, "ahead", None) else None  # (work that can overlap the imports)
+    try:
+        return _dispatch(a)
+    finally:  # work started ahead and not taken (the command failed first) is stopped, not left running
+        if a.started is not None:
+            a.started[-1].cancel()
+
+
+def _dispatch(a) -> int:
     _import_open3d_deferring_dash()
     if a.traceback:
         return int(a.func(a) or 0)

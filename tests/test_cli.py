@@ -133,6 +133,17 @@ def test_rig_cleans_a_point_cloud_while_open3d_loads(capsys, files, tmp_path, fa
     _write_ply(tmp_path / "mesh.ply", tpl.vertices, tpl.faces)
     run(capsys, "rig", tmp_path / "mesh.ply", "-o", tmp_path / "m.npz")  # (the fake's rig does not fit it)
     assert fake_rig.fake.cleaned[-1][1] is None and fake_rig.fake.cleaned[-1][0].is_mesh
+    # a command that fails before taking the cleaning stops it (no process is left running)
+    import os
+
+    started = []
+    orig = cli._rig_ahead
+    monkeypatch.setattr(cli, "_rig_ahead", lambda a: started.append(orig(a)) or started[-1])
+    assert_error(capsys, ["rig", files / "target.ply", "--template", "nobody", "-o", tmp_path / "r3.npz"],
+                 "unknown template")
+    job = started[-1][1]
+    with pytest.raises(ChildProcessError):
+        os.waitpid(job._pid, os.WNOHANG)  # (reaped: cancelled and waited for)
     monkeypatch.setenv("O3DSKIN_FORK", "0")
     run(capsys, "rig", files / "target.ply", "-o", tmp_path / "r2.npz")
     assert fake_rig.fake.cleaned[-1][1] is None
