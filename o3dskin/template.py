@@ -261,6 +261,26 @@ def _parents_first_order(parents: np.ndarray) -> np.ndarray:
 # ======================================================================================================
 # the embedded MakeHuman body
 # ======================================================================================================
+_SHAPE_MODEL_VERSION = "1"
+
+
+@lru_cache(maxsize=None)
+def _template_file_hash() -> str:
+    return hashlib.sha1(TEMPLATE_FILE.read_bytes()).hexdigest()
+
+
+def _shape_model_path(key: tuple) -> Path | None:
+    """Where the embedded body's shape model for ``key`` is cached (the cache folder of the spectral bases,
+    :func:`o3dskin.basis.default_cache_dir`), keyed by the embedded data's content and ``key``; None if unknown."""
+    try:
+        from .basis import default_cache_dir
+
+        h = hashlib.sha1(f"{_SHAPE_MODEL_VERSION}|{_template_file_hash()}|{key!r}".encode()).hexdigest()
+        return default_cache_dir() / f"shape-model-{h[:24]}.npz"
+    except OSError:
+        return None
+
+
 @lru_cache(maxsize=1)
 def _makehuman_data() -> dict:
     if not TEMPLATE_FILE.exists():
@@ -380,6 +400,16 @@ class MakeHumanModel:
         cache = MakeHumanModel._shape_models  # shared by every model object: load_template() builds a new one
         if key in cache:
             return cache[key]
+        # ... and on disk (every fresh process would spend 0.06-0.4 s on it; 0.4 s where its BLAS threads meet
+        # other work, as at a command's start)
+        path = _shape_model_path(key)
+        if path is not None and path.exists():
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    cache[key] = ShapeModel(z["vertices"], z["joints"])
+                return cache[key]
+            except Exception:  # noqa: BLE001 - a corrupt cache file is recomputed
+                pass
         base = {k: 0.5 for k in MACRO_PARAMS}
         base.update({k: float(v) for k, v in params.items()})
         rng = np.random.default_rng(seed)
@@ -395,9 +425,15 @@ class MakeHumanModel:
         ev, vec = ev[::-1].clip(0.0), vec[:, ::-1]
         m = max(1, int(np.sum(np.sqrt(ev / (Bs.shape[1] // 3)) >= min_rms)))
         D = (np.linalg.solve(L.T, vec[:, :m] * np.sqrt(ev[:m])).T @ Bs).reshape(m, -1, 3)  # (m, n + H, 3)
-        Dv = np.transpose(D[:, : self.n], (1, 2, 0))
+        Dv = np.ascontiguousarray(np.transpose(D[:, : self.n], (1, 2, 0)))  # (as it is read back from disk)
         Dj = (self.head_reg @ np.transpose(D, (1, 2, 0)).reshape(D.shape[1], -1)).reshape(-1, 3, m)  # (B, 3, m)
         cache[key] = ShapeModel(Dv, Dj)
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                atomic_savez(path, dict(vertices=Dv, joints=Dj))
+            except (OSError, ValueError):  # (no usable cache folder: computed again next time)
+                pass
         return cache[key]
 
     def skeleton_for(self, ext_points: np.ndarray) -> Skeleton:

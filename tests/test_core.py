@@ -185,6 +185,34 @@ def test_shape_model_spans_makehuman_bodies():
         assert np.abs(J - body.joints).max() < 0.006, (p, np.abs(J - body.joints).max(), shift)
 
 
+def test_shape_model_is_cached_on_disk(tmp_path, monkeypatch):
+    """The shape model a fresh process would recompute is read back from the cache folder: the same arrays; a
+    corrupt file is recomputed (and rewritten); an unwritable folder only costs the computation."""
+    from o3dskin import template as tm
+
+    monkeypatch.setenv("O3DSKIN_CACHE", str(tmp_path / "new"))  # (a fresh machine: the folder is made)
+    monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
+    model = MakeHumanModel()
+    sm = model.shape_model(n_samples=500, weight=0.7)
+    files = list((tmp_path / "new").glob("shape-model-*.npz"))
+    assert len(files) == 1
+    monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
+    back = model.shape_model(n_samples=500, weight=0.7)
+    assert back is not sm and np.array_equal(back.vertices, sm.vertices) and np.array_equal(back.joints, sm.joints)
+    assert model.shape_model(n_samples=500, weight=0.6) is not back  # other parameters, another entry
+    assert len(list((tmp_path / "new").glob("shape-model-*.npz"))) == 2
+    files[0].write_bytes(b"not an npz")
+    monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
+    again = model.shape_model(n_samples=500, weight=0.7)
+    assert np.array_equal(again.vertices, sm.vertices)
+    with np.load(files[0]) as z:
+        assert np.array_equal(z["vertices"], sm.vertices)
+    monkeypatch.setenv("O3DSKIN_CACHE", str(tmp_path / "file"))
+    (tmp_path / "file").write_text("a file, not a folder")
+    monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
+    assert np.array_equal(model.shape_model(n_samples=500, weight=0.7).vertices, sm.vertices)
+
+
 def test_from_arrays_reorders_and_validates():
     # a 3-bone chain given children-first
     V = np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0], [0.1, 2.5, 0]], float)
