@@ -457,6 +457,56 @@ def _one_line(e: BaseException) -> str:
     return msg or type(e).__name__
 
 
+# numpy submodules SciPy's array-API layer touches while it imports (it copies numpy's whole namespace) and no
+# command uses: f2py (~0.1 s, it compiles ~60 regular expressions), testing (unittest and friends), ma
+_UNUSED_NUMPY = ("f2py", "testing", "ma")
+
+
+def _defer_unused_numpy() -> list:
+    """Stand-ins for :data:`_UNUSED_NUMPY` until :func:`_end_deferral`: a stand-in imports the real module the first
+    time anything of it is used (so nothing breaks, it only costs then); returns the stand-ins."""
+    import importlib
+    import types
+
+    import numpy
+
+    class _Deferred(types.ModuleType):
+        def _real(self):
+            if sys.modules.get(self.__name__) is self:
+                del sys.modules[self.__name__]
+            parent, _, attr = self.__name__.rpartition(".")
+            if getattr(sys.modules[parent], attr, None) is self:
+                delattr(sys.modules[parent], attr)
+            return importlib.import_module(self.__name__)
+
+        def __getattr__(self, attr):
+            return getattr(self._real(), attr)
+
+    stubs = []
+    for attr in _UNUSED_NUMPY:
+        name = "numpy." + attr
+        if name in sys.modules or attr in vars(numpy):
+            continue
+        stub = _Deferred(name)
+        sys.modules[name] = stub
+        setattr(numpy, attr, stub)
+        stubs.append(stub)
+    return stubs
+
+
+def _end_deferral(stubs: list) -> None:
+    """The stand-ins of :func:`_defer_unused_numpy` leave ``sys.modules`` and numpy: a later import gets the real
+    module (references already taken to a stand-in keep working through it)."""
+    import numpy
+
+    for stub in stubs:
+        if sys.modules.get(stub.__name__) is stub:
+            del sys.modules[stub.__name__]
+        attr = stub.__name__.rpartition(".")[2]
+        if vars(numpy).get(attr) is stub:
+            delattr(numpy, attr)
+
+
 def _import_open3d_deferring_dash() -> None:
     """Import Open3D with its plotly viewer's imports (Dash, plotly) deferred.
 
@@ -507,16 +557,22 @@ def main(argv=None) -> int:
     if not getattr(a, "func", None):
         parser.print_help()
         return 2
-    a.started = a.ahead(a) if getattr(a, "ahead", None) else None  # (work that can overlap the imports)
+    stubs = _defer_unused_numpy() if "scipy" not in sys.modules else []
     try:
+        try:
+            if stubs:
+                import scipy.sparse  # noqa: F401 - (SciPy's array-API layer copies numpy's namespace now)
+            a.started = a.ahead(a) if getattr(a, "ahead", None) else None  # (work that can overlap the imports)
+            _import_open3d_deferring_dash()
+        finally:
+            _end_deferral(stubs)
         return _dispatch(a)
     finally:  # work started ahead and not taken (the command failed first) is stopped, not left running
-        if a.started is not None:
+        if getattr(a, "started", None) is not None:
             a.started[-1].cancel()
 
 
 def _dispatch(a) -> int:
-    _import_open3d_deferring_dash()
     if a.traceback:
         return int(a.func(a) or 0)
     try:

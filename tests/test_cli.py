@@ -479,6 +479,26 @@ def test_open3d_import_defers_dash():
     assert out.stdout.strip() == "ok"
 
 
+def test_cli_defers_numpy_submodules_it_does_not_use(tmp_path):
+    """A command's process does not import numpy.f2py or numpy.testing (SciPy's array-API layer would, ~0.13 s);
+    they import normally afterwards, and SciPy's references to them work (the real modules, on first use)."""
+    code = (
+        "import sys\n"
+        "from o3dskin import cli\n"
+        f"assert cli.main(['synth', '--n', '1', '--kinds', 'cloud', '--out', {str(tmp_path)!r}]) == 0\n"
+        "assert 'scipy.sparse' in sys.modules\n"
+        "assert not any(m in sys.modules for m in ('numpy.f2py', 'numpy.testing')), 'imported'\n"
+        "import numpy, numpy.ma, numpy.testing\n"
+        "assert numpy.ma.masked_array([1, 2]).sum() == 3 and numpy.testing.__file__\n"
+        "import scipy._lib.array_api_compat.numpy as xp\n"
+        "assert xp.testing.assert_allclose is numpy.testing.assert_allclose and xp.f2py.__name__ == 'numpy.f2py'\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
+
+
 def test_rig_warns_of_an_unreliable_map(capsys, files, tmp_path, monkeypatch, case_rig):
     """rig() warnings reach the user as one stderr line each; the rig is still written."""
     import warnings
