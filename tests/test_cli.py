@@ -472,11 +472,15 @@ def test_open3d_import_defers_dash():
         "assert dp.html._target() is dash.html and hasattr(dash, 'Dash') and dash.__file__\n"
         "import plotly.graph_objects as go\n"
         "assert dp.go._target() is go and isinstance(fig, go.Figure) and go.__file__\n"
-        "print('ok')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    _python_checks(code)
+
+
+def _python_checks(code: str) -> None:
+    """Run ``code`` (assertions) in a fresh interpreter: what a command's own process imports."""
+    out = subprocess.run([sys.executable, "-c", code + "print('ok')\n"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "ok"
+    assert out.stdout.strip().endswith("ok")
 
 
 def test_cli_defers_numpy_submodules_it_does_not_use(tmp_path):
@@ -492,11 +496,8 @@ def test_cli_defers_numpy_submodules_it_does_not_use(tmp_path):
         "assert numpy.ma.masked_array([1, 2]).sum() == 3 and numpy.testing.__file__\n"
         "import scipy._lib.array_api_compat.numpy as xp\n"
         "assert xp.testing.assert_allclose is numpy.testing.assert_allclose and xp.f2py.__name__ == 'numpy.f2py'\n"
-        "print('ok')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().endswith("ok")
+    _python_checks(code)
 
 
 def test_rig_warns_of_an_unreliable_map(capsys, files, tmp_path, monkeypatch, case_rig):
