@@ -400,9 +400,10 @@ class MakeHumanModel:
         cache = MakeHumanModel._shape_models  # shared by every model object: load_template() builds a new one
         if key in cache:
             return cache[key]
-        # ... and on disk (every fresh process would spend 0.06-0.4 s on it; 0.4 s where its BLAS threads meet
-        # other work, as at a command's start)
-        path = _shape_model_path(key)
+        # ... and, for the embedded body itself (every command's template), on disk: every fresh process would spend
+        # 0.06-0.4 s on it (0.4 s where its BLAS threads meet other work, as at a command's start). Other bodies'
+        # models (5 MB each) are not written: a caller may make thousands of bodies
+        path = None if params else _shape_model_path(key)
         if path is not None and path.exists():
             try:
                 with np.load(path, allow_pickle=False) as z:

@@ -186,31 +186,32 @@ def test_shape_model_spans_makehuman_bodies():
 
 
 def test_shape_model_is_cached_on_disk(tmp_path, monkeypatch):
-    """The shape model a fresh process would recompute is read back from the cache folder: the same arrays; a
-    corrupt file is recomputed (and rewritten); an unwritable folder only costs the computation."""
+    """The embedded body's shape model, which a fresh process would recompute, is read back from the cache folder:
+    the same arrays; a corrupt file is recomputed (and rewritten); an unusable folder only costs the computation;
+    other bodies' models are not written (a caller may make thousands of bodies)."""
     from o3dskin import template as tm
 
     monkeypatch.setenv("O3DSKIN_CACHE", str(tmp_path / "new"))  # (a fresh machine: the folder is made)
     monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
     model = MakeHumanModel()
-    sm = model.shape_model(n_samples=500, weight=0.7)
+    sm = model.shape_model(n_samples=500)
     files = list((tmp_path / "new").glob("shape-model-*.npz"))
     assert len(files) == 1
     monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
-    back = model.shape_model(n_samples=500, weight=0.7)
+    back = model.shape_model(n_samples=500)
     assert back is not sm and np.array_equal(back.vertices, sm.vertices) and np.array_equal(back.joints, sm.joints)
-    assert model.shape_model(n_samples=500, weight=0.6) is not back  # other parameters, another entry
-    assert len(list((tmp_path / "new").glob("shape-model-*.npz"))) == 2
+    model.shape_model(n_samples=500, weight=0.7)  # another body: in memory only
+    assert len(list((tmp_path / "new").glob("shape-model-*.npz"))) == 1
     files[0].write_bytes(b"not an npz")
     monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
-    again = model.shape_model(n_samples=500, weight=0.7)
+    again = model.shape_model(n_samples=500)
     assert np.array_equal(again.vertices, sm.vertices)
     with np.load(files[0]) as z:
         assert np.array_equal(z["vertices"], sm.vertices)
     monkeypatch.setenv("O3DSKIN_CACHE", str(tmp_path / "file"))
     (tmp_path / "file").write_text("a file, not a folder")
     monkeypatch.setattr(tm.MakeHumanModel, "_shape_models", {})
-    assert np.array_equal(model.shape_model(n_samples=500, weight=0.7).vertices, sm.vertices)
+    assert np.array_equal(model.shape_model(n_samples=500).vertices, sm.vertices)
 
 
 def test_from_arrays_reorders_and_validates():
