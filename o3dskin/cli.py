@@ -12,6 +12,7 @@ import math
 import os
 import sys
 import time
+import types
 import warnings
 from pathlib import Path
 
@@ -153,6 +154,17 @@ def _motion(rig, args, template=None):
 
 
 # ------------------------------------------------------------------------------------------------ commands
+def _scaled(shape, scale: float | None):
+    """``shape`` with its points times ``--scale`` (a copy; as it is without one)."""
+    if scale is None:
+        return shape
+    if not (math.isfinite(scale) and scale > 0):
+        raise CLIError(f"--scale {scale}: expected a positive number (0.001 for millimetres)")
+    shape = shape.copy()
+    shape.points = shape.points * float(scale)
+    return shape
+
+
 def _rig_ahead(a):
     """Before Open3D is imported: a point-cloud target NumPy can read (a plain binary .ply, .npy, .npz) is read
     and its cleaning started in a forked process, so that it overlaps Open3D's import and the template's loading
@@ -162,8 +174,7 @@ def _rig_ahead(a):
     try:
         target = Path(a.target)
         ext = target.suffix.lower()
-        if ext not in (".ply", ".npy", ".npz") or not target.is_file() or \
-                (a.scale is not None and not (math.isfinite(a.scale) and a.scale > 0)):
+        if ext not in (".ply", ".npy", ".npz") or not target.is_file():
             return None
         from functools import partial
 
@@ -175,9 +186,7 @@ def _rig_ahead(a):
         raw = load_geometry(target, without_open3d=True)
         if raw is None or raw.is_mesh:
             return None
-        if a.scale is not None:
-            raw = raw.copy()
-            raw.points = raw.points * float(a.scale)
+        raw = _scaled(raw, a.scale)
         return raw, fork_call(partial(clean, raw))
     except Exception:  # noqa: BLE001 - the ordinary path reports any problem
         return None
@@ -194,12 +203,7 @@ def cmd_rig(a) -> int:
         shape, cleaning = ahead
     else:
         cleaning = None
-        shape = _load_target(target)
-        if a.scale is not None:
-            if not (math.isfinite(a.scale) and a.scale > 0):
-                raise CLIError(f"--scale {a.scale}: expected a positive number (0.001 for millimetres)")
-            shape = shape.copy()
-            shape.points = shape.points * float(a.scale)
+        shape = _scaled(_load_target(target), a.scale)
     try:
         from .rig import rig as rig_fn
     except ImportError:
@@ -457,54 +461,64 @@ def _one_line(e: BaseException) -> str:
     return msg or type(e).__name__
 
 
+class _Deferred(types.ModuleType):
+    """A stand-in for module ``module`` (or, with ``attr``, for that attribute of it) which an import chain pulls
+    in and no command uses: the real one is imported the first time anything of it is used (so nothing breaks, it
+    only costs then). :func:`_install` puts module stand-ins in place, :func:`_withdraw` takes them out."""
+
+    def __init__(self, module: str, attr: str | None = None):
+        super().__init__(module if attr is None else f"{module}.{attr}")
+        self._module, self._attr = module, attr
+
+    def _target(self):
+        import importlib
+
+        if self._attr is None:
+            _withdraw([self])  # (so that the import below finds the real module)
+            return importlib.import_module(self._module)
+        return getattr(importlib.import_module(self._module), self._attr)
+
+    def __getattr__(self, attr):
+        if attr.startswith("__"):  # (probes such as __path__ or __file__: a stand-in has none)
+            raise AttributeError(attr)
+        return getattr(self._target(), attr)
+
+    def __call__(self, *args, **kwargs):
+        return self._target()(*args, **kwargs)
+
+
+def _install(stubs: list) -> list:
+    """Module stand-ins into ``sys.modules`` (and onto their parent module, as an import would); returns them."""
+    for stub in stubs:
+        sys.modules[stub.__name__] = stub
+        parent, _, attr = stub.__name__.rpartition(".")
+        if parent in sys.modules:
+            setattr(sys.modules[parent], attr, stub)
+    return stubs
+
+
+def _withdraw(stubs: list) -> None:
+    """Stand-ins out of ``sys.modules`` and their parent: a later import gets the real module (references already
+    taken to a stand-in keep working through it)."""
+    for stub in stubs:
+        if sys.modules.get(stub.__name__) is stub:
+            del sys.modules[stub.__name__]
+        parent, _, attr = stub.__name__.rpartition(".")
+        if parent in sys.modules and vars(sys.modules[parent]).get(attr) is stub:
+            delattr(sys.modules[parent], attr)
+
+
 # numpy submodules SciPy's array-API layer touches while it imports (it copies numpy's whole namespace) and no
 # command uses: f2py (~0.1 s, it compiles ~60 regular expressions), testing (unittest and friends), ma
 _UNUSED_NUMPY = ("f2py", "testing", "ma")
 
 
 def _defer_unused_numpy() -> list:
-    """Stand-ins for :data:`_UNUSED_NUMPY` until :func:`_end_deferral`: a stand-in imports the real module the first
-    time anything of it is used (so nothing breaks, it only costs then); returns the stand-ins."""
-    import importlib
-    import types
-
+    """Stand-ins for :data:`_UNUSED_NUMPY` (until :func:`_withdraw`)."""
     import numpy
 
-    class _Deferred(types.ModuleType):
-        def _real(self):
-            if sys.modules.get(self.__name__) is self:
-                del sys.modules[self.__name__]
-            parent, _, attr = self.__name__.rpartition(".")
-            if getattr(sys.modules[parent], attr, None) is self:
-                delattr(sys.modules[parent], attr)
-            return importlib.import_module(self.__name__)
-
-        def __getattr__(self, attr):
-            return getattr(self._real(), attr)
-
-    stubs = []
-    for attr in _UNUSED_NUMPY:
-        name = "numpy." + attr
-        if name in sys.modules or attr in vars(numpy):
-            continue
-        stub = _Deferred(name)
-        sys.modules[name] = stub
-        setattr(numpy, attr, stub)
-        stubs.append(stub)
-    return stubs
-
-
-def _end_deferral(stubs: list) -> None:
-    """The stand-ins of :func:`_defer_unused_numpy` leave ``sys.modules`` and numpy: a later import gets the real
-    module (references already taken to a stand-in keep working through it)."""
-    import numpy
-
-    for stub in stubs:
-        if sys.modules.get(stub.__name__) is stub:
-            del sys.modules[stub.__name__]
-        attr = stub.__name__.rpartition(".")[2]
-        if vars(numpy).get(attr) is stub:
-            delattr(numpy, attr)
+    return _install([_Deferred("numpy." + m) for m in _UNUSED_NUMPY
+                     if "numpy." + m not in sys.modules and m not in vars(numpy)])
 
 
 def _import_open3d_deferring_dash() -> None:
@@ -518,35 +532,18 @@ def _import_open3d_deferring_dash() -> None:
     """
     if any(m in sys.modules for m in ("open3d", "dash", "plotly")):
         return
-    import importlib
-    import types
-
-    class _Deferred:
-        def __init__(self, module: str, name: str | None = None):
-            self._module, self._name = module, name
-
-        def _target(self):
-            m = importlib.import_module(self._module)
-            return m if self._name is None else getattr(m, self._name)
-
-        def __getattr__(self, attr):
-            return getattr(self._target(), attr)
-
-        def __call__(self, *args, **kwargs):
-            return self._target()(*args, **kwargs)
-
-    dash = types.ModuleType("dash")
+    dash = types.ModuleType("dash")  # (a plain module: ``from dash import html`` must not import Dash)
     dash.html, dash.dcc, dash.Dash = _Deferred("dash", "html"), _Deferred("dash", "dcc"), _Deferred("dash", "Dash")
     plotly = types.ModuleType("plotly")
-    plotly.graph_objects = _Deferred("plotly.graph_objects")
-    stubs = {"dash": dash, "plotly": plotly, "plotly.graph_objects": plotly.graph_objects}
-    sys.modules.update(stubs)
+    sys.modules.update(dash=dash, plotly=plotly)
+    stubs = _install([_Deferred("plotly.graph_objects")])
     try:
         import open3d  # noqa: F401
     except ImportError:
         pass  # reported by the command that needs it
     finally:
-        for name, stub in stubs.items():
+        _withdraw(stubs)
+        for name, stub in (("dash", dash), ("plotly", plotly)):
             if sys.modules.get(name) is stub:
                 del sys.modules[name]
 
@@ -565,7 +562,7 @@ def main(argv=None) -> int:
             a.started = a.ahead(a) if getattr(a, "ahead", None) else None  # (work that can overlap the imports)
             _import_open3d_deferring_dash()
         finally:
-            _end_deferral(stubs)
+            _withdraw(stubs)
         return _dispatch(a)
     finally:  # work started ahead and not taken (the command failed first) is stopped, not left running
         if getattr(a, "started", None) is not None:
