@@ -530,6 +530,7 @@ _FACING_MARGIN = 0.05
 _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
 _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
 _SECOND_OPINIONS = 3
+_LOOKS_AHEAD = 2  # second opinions registered beside the choice's refinement (stopped if the map is not doubtful)
 _OPINION_ROUNDS = 2  # rounds of second opinions while the map stays doubtful
 # mean confidence below which the tips are labelled afresh from an axes-only registration (every map of 108
 # dense benchmark targets was judged >= 0.70; a raised-arms scan whose left hand is lost in a hole and whose right
@@ -1649,7 +1650,23 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 seen_h.add(x["h"])
         return alts[:_SECOND_OPINIONS]
 
-    spec = None  # (labelling, its registration in a forked process)
+    def ahead(xs):
+        """The looks of labellings ``xs`` started in a forked process, on the core this one leaves idle (a
+        refinement's steps use one): (``xs``, the work under way), or None (nothing to look at, one core)."""
+        return (xs, fork_call(partial(list, map(look, xs)))) if xs and _WORKERS > 1 else None
+
+    def taken(spec, alts):
+        """The looks ``spec`` (:func:`ahead`) made of ``alts``, by rank (waiting for them where ``alts`` are
+        the labellings looked at); the work is stopped if they are not needed."""
+        pre = {}
+        if spec is not None:
+            xs, work = spec
+            if alts and all(j < len(alts) and alts[j] is x for j, x in enumerate(xs)):
+                pre = dict(enumerate(work.result()))
+            work.cancel()
+        return pre
+
+    spec = None  # (labellings, their looks in a forked process)
     if looks:
         r1 = reg.copy()
         r1.c[:] = shape_c
@@ -1660,18 +1677,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         fin, looked = done[0], done[1:]
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     else:
-        # the first second opinion's registration starts at once in a forked process, on the core the
-        # refinement leaves idle; it is stopped if the map is not doubtful
-        first = alternatives(c)[:1] if _WORKERS > 1 else []
-        spec = (first[0], fork_call(partial(look, first[0]))) if first else None
+        # the first second opinions' registrations start at once in a forked process, on the core the
+        # refinement leaves idle; they are stopped if the map is not doubtful
+        spec = ahead(alternatives(c)[:_LOOKS_AHEAD])
         fin = finish(reg, Rw, trans, shape_c, scale)
     conf0 = float(fin["conf"].mean())
     alts = alternatives(c) if conf0 < _SECOND_OPINION_BELOW else []
-    pre: dict = {}  # second opinions already registered (by their rank among the alternatives)
-    if spec is not None:
-        if alts and alts[0] is spec[0]:
-            pre[0] = spec[1].result()
-        spec[1].cancel()
+    pre = taken(spec, alts)  # second opinions already registered (by their rank among the alternatives)
 
     def opinions(c, fin, alts, pre, key):
         """The alternatives ``alts`` (``pre``: those registered already, by rank) against the choice (``c``,
@@ -1701,14 +1713,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # get the same full registration and refinement; the best explained target wins. A doubtful map (not a
         # bad one): they are registered, and the one that explains the target better than the choice, if any, is
         # refined and compared. Still doubtful after that: the next few labellings get the same
+        # The next round's labellings do not depend on this round's choice (every labelling of it is tried
+        # by then): their looks start in a forked process while this round registers and refines its own
         tried = {c["h"]}
         for rnd in range(_OPINION_ROUNDS):
             if rnd:
-                if float(fin["conf"].mean()) >= _SECOND_OPINION_BELOW:
+                alts = alternatives(c, tried) if float(fin["conf"].mean()) < _SECOND_OPINION_BELOW else []
+                pre = taken(spec, alts)
+                if not alts:
                     break
-                alts, pre = alternatives(c, tried), {}
             tried |= {x["h"] for x in alts}
+            spec = ahead(alternatives(c, tried)) if rnd + 1 < _OPINION_ROUNDS else None
             c, fin = opinions(c, fin, alts, pre, "second_opinion" + (f"_{rnd + 1}" if rnd else ""))
+        taken(spec, [])
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the
         # head): the template is registered from the principal axes alone — long axis either way, facing four

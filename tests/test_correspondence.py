@@ -605,7 +605,7 @@ def test_hand_search_turns_a_misplaced_hand_back(tpl, monkeypatch):
 
 @pytest.mark.slow
 def test_a_doubtful_map_gets_the_same_second_opinions_forked_or_not(tpl, monkeypatch):
-    """The first second opinion is registered in a forked process while the choice is refined (and stopped when
+    """The first second opinions are registered in a forked process while the choice is refined (and stopped when
     the map is not doubtful); the map, the opinions compared and the choice are those of the same work done in
     this process alone."""
     c = Generator(7).case(11, kind="cloud", style="walk")
@@ -620,10 +620,11 @@ def test_a_doubtful_map_gets_the_same_second_opinions_forked_or_not(tpl, monkeyp
 
 
 @pytest.mark.slow
-def test_a_map_still_doubtful_after_three_opinions_gets_three_more(tpl):
+def test_a_map_still_doubtful_after_three_opinions_gets_three_more(tpl, monkeypatch):
     """A walk cloud with exact normals (as a scanner may give them): the first map and its three second opinions
     all explain the target poorly (mean confidence < 0.75, the map 8.7 cm off); the next three labellings hold
-    the right one."""
+    the right one. Their looks, registered in a forked process during the first round, are those of the same
+    work done in this process alone."""
     from dataclasses import replace
 
     from o3dskin.synth import closest_on_mesh
@@ -640,6 +641,11 @@ def test_a_map_still_doubtful_after_three_opinions_gets_three_more(tpl):
     assert "second_opinion_2" in cor.info
     err = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1).mean()
     assert err < 0.01, err  # measured 0.40 cm (8.65 cm after one round)
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    here = correspond(tpl, exact, seed=11)
+    assert [here.info[k] for k in ("second_opinion", "second_opinion_2")] == \
+        [cor.info[k] for k in ("second_opinion", "second_opinion_2")]
+    assert np.array_equal(here.template_points, cor.template_points)
 
 
 def test_arm_search_geometry_helpers():
