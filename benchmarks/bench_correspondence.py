@@ -7,6 +7,7 @@
     python benchmarks/bench_correspondence.py --wide         # 36 more hard cases: other seeds, contact/action/walk
     python benchmarks/bench_correspondence.py --general      # same-topology targets through the automatic map too
     python benchmarks/bench_correspondence.py --sparse       # the main set's clouds with 3k and 8k points (sparse scans)
+    python benchmarks/bench_correspondence.py --jointed      # the main set's bodies cut into a jointed mannequin's parts
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
 styles cycled, self-contact and walk frames included). A point counts as flipped when its mapped template point
@@ -37,6 +38,9 @@ def main():
                          "cases are otherwise mapped vertex for vertex)")
     ap.add_argument("--sparse", action="store_true",
                     help="the main set's --n point-cloud cases instead, sampled with 3000 and with 8000 points")
+    ap.add_argument("--jointed", action="store_true",
+                    help="the main set's --n same-topology cases instead, each cut into 14 separate parts (a jointed "
+                         "mannequin's: head, torso, upper arms, forearms, hands, thighs, shins, feet)")
     ap.add_argument("--hand-search", action="store_true",
                     help="correspond(..., hand_search=True), as rig() runs it (off by default in correspond())")
     ap.add_argument("--repeat", type=int, default=1,
@@ -53,6 +57,8 @@ def main():
                            ("remeshed", "contact", None), ("cloud", "walk", 25000), ("remeshed", "action", None)])]
     elif a.sparse:
         plan = [(a.seed, i, "cloud", styles[i % len(styles)], n, i) for n in (3000, 8000) for i in range(a.n)]
+    elif a.jointed:
+        plan = [(a.seed, i, "jointed", styles[i % len(styles)], None, i) for i in range(a.n)]
     else:
         plan = [(a.seed, i, kind, styles[i % len(styles)], None, i) for kind in ("same", "remeshed", "cloud")
                 for i in range(a.n)]
@@ -85,7 +91,7 @@ def main():
           "| time / case (s, max) |")
     print("|---|---|---|---|---|---|---|")
     groups = [(f"cloud {n // 1000}k", lambda x, n=n: x[0] == "cloud" and x[2] == n) for n in (3000, 8000)] \
-        if a.sparse else [(k, lambda x, k=k: x[0] == k) for k in ("same", "remeshed", "cloud")]
+        if a.sparse else [(k, lambda x, k=k: x[0] == k) for k in ("same", "remeshed", "cloud", "jointed")]
     for kind, sel in groups:
         r = [x for x in rows if sel(x)]
         if not r:

@@ -337,9 +337,10 @@ def _compact_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return V[used], new[F]
 
 
-def surface_samples(points: np.ndarray, faces: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
+def surface_samples(points: np.ndarray, faces: np.ndarray, m: int, seed: int = 0, with_faces: bool = False):
     """(m, 3) evenly spread points on a triangle mesh: 4 m area-weighted random samples (numpy RNG, seeded),
-    reduced to m by farthest-point sampling (blue-noise-like spacing)."""
+    reduced to m by farthest-point sampling (blue-noise-like spacing). ``with_faces``: also the (m,) triangle
+    each point lies on."""
     v = points[faces]
     area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     if not np.isfinite(area.sum()) or area.sum() <= 0:
@@ -351,7 +352,8 @@ def surface_samples(points: np.ndarray, faces: np.ndarray, m: int, seed: int = 0
     s1 = np.sqrt(r1)
     bary = np.stack([1 - s1, s1 * (1 - r2), s1 * r2], 1)
     samples = np.einsum("nk,nkj->nj", bary, v[tri])
-    return samples[farthest_point_sample(samples, int(m), seed=seed)]
+    keep = farthest_point_sample(samples, int(m), seed=seed)
+    return (samples[keep], tri[keep]) if with_faces else samples[keep]
 
 
 def _idw(sub_points: np.ndarray, points: np.ndarray, k: int = 3) -> tuple[sp.csr_matrix, np.ndarray]:

@@ -946,8 +946,12 @@ def _geodesic_domain(shape, max_points: int, seed: int):
         # a mesh; on an even sample of its surface the point-cloud solver's neighbourhoods bridge the seams
         from .basis import surface_samples
 
-        P = surface_samples(P, shape.faces, max_points, seed=seed)
-        return _sample_domain(P, None)
+        from .geometry import face_normals
+
+        # (with their faces' normals: the sheet-cut graph keeps a limb's parts touching another part apart, as
+        # for a raw cloud; the heat method's neighbourhoods joined a mannequin's legs and its raised hands)
+        P, tri = surface_samples(P, shape.faces, max_points, seed=seed, with_faces=True)
+        return _sample_domain(P, face_normals(shape.points, shape.faces[tri]))
     elif shape.is_mesh:
         if shape.n_points <= max_points:
             return P, shape.faces, vertex_areas(P, shape.faces), HeatGeodesics(P, shape.faces)

@@ -10,6 +10,10 @@ about the vertical axis and moved, delivered as one of three kinds:
   a scanner's reconstruction would;
 * ``cloud``     20-60k points sampled on the surface, optional noise (1-3 mm) and holes (occluded patches).
 
+and, asked for by name only, ``jointed``: the ``same`` case cut into 14 separate parts as a jointed mannequin's
+(head and neck, torso, each upper arm, forearm, hand, thigh, shin and foot): the faces that join two parts are
+dropped.
+
 Ground truth (:class:`Case`): per-point weights (barycentric on the closest true triangle), posed and rest joints,
 pose parameters (library convention, global yaw/offset folded into the root), per-point rest positions (the point
 un-posed with its true weights, so re-posing them reproduces the target exactly), the point of the *template's*
@@ -298,8 +302,8 @@ class Generator:
              n_points: int | None = None, noise: float | None = None, holes: int | None = None,
              yaw: float | None = None, offset=None, n_vertices: int | None = None) -> Case:
         """Case number ``index`` of this seed; any argument left None is drawn at random (deterministically)."""
-        if kind is not None and kind not in KINDS:
-            raise ValueError(f"unknown kind {kind!r}; choose one of {', '.join(KINDS)}")
+        if kind is not None and kind not in KINDS + ("jointed",):
+            raise ValueError(f"unknown kind {kind!r}; choose one of {', '.join(KINDS + ('jointed',))}")
         if style is not None and style not in STYLES:
             raise ValueError(f"unknown pose style {style!r}; choose one of {', '.join(STYLES)}")
         if n_points is not None and not (100 <= int(n_points) <= 5_000_000):
@@ -343,11 +347,11 @@ class Generator:
         F = body.faces
         meta = dict(seed=self.seed, index=int(index), yaw=yaw, offset=offset.tolist())
 
-        if kind == "same":
+        if kind in ("same", "jointed"):
             tri = _vertex_triangles(F, body.n_vertices)
             bary = _vertex_bary(F, tri, body.n_vertices)
             points = posedV.copy()
-            faces = F.copy()
+            faces = F.copy() if kind == "same" else F[_within_one_part(body, F)]
             W = body.weights.copy()
         elif kind == "remeshed":
             nv = int(rng.integers(5000, 20001)) if n_vertices is None else int(n_vertices)
@@ -380,6 +384,26 @@ class Generator:
                     rest_joints=skel.heads.copy(), poses=poses, trans=trans, rest_points=rest_points,
                     template_points=template_points, template_tri=tri, template_bary=bary,
                     bone_names=list(skel.names), parents=skel.parents.copy(), shape=shape, meta=meta)
+
+
+_JOINTED_PART = {"neck": "head", "toe": "foot", "finger": "hand", "clavicle": "torso", "spine": "torso",
+                 "pelvis": "torso", None: "torso"}
+
+
+def _within_one_part(body: Template, F: np.ndarray) -> np.ndarray:
+    """(m,) whether each face lies within one part of a jointed mannequin (by each vertex's dominant bone: head
+    and neck, torso, and each side's upper arm, forearm, hand, thigh, shin, foot)."""
+    from .posing import bone_role, bone_side
+
+    sk = body.skeleton
+    part = []
+    for q, name in enumerate(sk.names):
+        role = bone_role(name)
+        role = _JOINTED_PART.get(role, role)
+        part.append(role if role in ("head", "torso") else f"{role}_{bone_side(sk.heads[q, 0])}")
+    _, lab = np.unique(np.array(part), return_inverse=True)
+    v = lab[dominant_bones(body.weights)]
+    return (v[F[:, 0]] == v[F[:, 1]]) & (v[F[:, 1]] == v[F[:, 2]])
 
 
 def _vertex_triangles(F: np.ndarray, n: int) -> np.ndarray:

@@ -240,6 +240,17 @@ def test_jointed_mannequin_parts(tpl):
         assert e.mean() < 0.02, f"max_basis_points {mbp}: mean {e.mean() * 100:.1f} cm"
 
 
+def test_a_jointed_mannequin_walking_maps_its_legs(tpl):
+    """A walk frame of a body cut into a jointed mannequin's 14 parts: its geodesics run on a surface sample whose
+    neighbourhood graph is cut between sheets (the point-cloud heat method's neighbourhoods joined the legs: the
+    map was 35.9 cm off)."""
+    c = Generator(0).case(11, kind="jointed", style="walk")
+    sh = clean(as_shape(c.points, c.faces))
+    cor = correspond(tpl, sh, seed=11, shared_topology=False)
+    e = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1).mean()
+    assert e < 0.01, f"{e * 100:.1f} cm"  # measured 0.30 cm
+
+
 def test_relatives_of_a_labelling():
     """The facing test's relatives: mirror (hands and feet swapped), feet swapped, hands swapped; a dropped hand
     (-1) matches any, the head must agree."""

@@ -5,6 +5,7 @@ import pytest
 from o3dskin.lbs import lbs
 from o3dskin.posing import LIMITS, PoseSampler
 from o3dskin.skeleton import axis_angle_to_matrix, forward_kinematics
+from o3dskin.geometry import as_shape, clean
 from o3dskin.synth import Case, Generator, generate
 
 
@@ -38,6 +39,21 @@ def test_cases_repose_exactly(gen, kind, style):
         assert not np.array_equal(c.faces[:100], gen.base.faces[:100])
     else:
         assert 20000 <= c.n_points <= 60000 and len(c.faces) == 0
+
+
+def test_a_jointed_case_is_the_same_body_in_separate_parts(gen):
+    """``kind="jointed"``: the ``same`` case (same points, same answers) with the faces that join two of a jointed
+    mannequin's parts dropped: 14 separate parts, each within one part's bones."""
+    from o3dskin.geometry import mesh_components
+
+    c = gen.case(4, kind="jointed", style="walk")
+    same = gen.case(4, kind="same", style="walk")
+    _check_case(c)
+    np.testing.assert_array_equal(c.points, same.points)
+    np.testing.assert_array_equal(c.template_points, same.template_points)
+    assert 0.9 * len(same.faces) < len(c.faces) < len(same.faces)
+    sh = clean(as_shape(c.points, c.faces))
+    assert mesh_components(sh.faces, sh.n_points)[0] == 14
 
 
 def test_cloud_noise_and_holes(gen):
