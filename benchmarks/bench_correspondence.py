@@ -8,6 +8,7 @@
     python benchmarks/bench_correspondence.py --general      # same-topology targets through the automatic map too
     python benchmarks/bench_correspondence.py --sparse       # the main set's clouds with 3k and 8k points (sparse scans)
     python benchmarks/bench_correspondence.py --jointed      # the main set's bodies cut into a jointed mannequin's parts
+    python benchmarks/bench_correspondence.py --coarse       # the main set's remeshes with 600 and 900 vertices (low-poly)
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
 styles cycled, self-contact and walk frames included). A point counts as flipped when its mapped template point
@@ -41,6 +42,8 @@ def main():
     ap.add_argument("--jointed", action="store_true",
                     help="the main set's --n same-topology cases instead, each cut into 14 separate parts (a jointed "
                          "mannequin's: head, torso, upper arms, forearms, hands, thighs, shins, feet)")
+    ap.add_argument("--coarse", action="store_true",
+                    help="the main set's --n remeshed cases instead, with 600 and with 900 vertices (low-poly meshes)")
     ap.add_argument("--hand-search", action="store_true",
                     help="correspond(..., hand_search=True), as rig() runs it (off by default in correspond())")
     ap.add_argument("--repeat", type=int, default=1,
@@ -57,6 +60,8 @@ def main():
                            ("remeshed", "contact", None), ("cloud", "walk", 25000), ("remeshed", "action", None)])]
     elif a.sparse:
         plan = [(a.seed, i, "cloud", styles[i % len(styles)], n, i) for n in (3000, 8000) for i in range(a.n)]
+    elif a.coarse:
+        plan = [(a.seed, i, "remeshed", styles[i % len(styles)], n, i) for n in (600, 900) for i in range(a.n)]
     elif a.jointed:
         plan = [(a.seed, i, "jointed", styles[i % len(styles)], None, i) for i in range(a.n)]
     else:
@@ -67,7 +72,8 @@ def main():
     correspond(tpl, ref, shared_topology=False)  # warm the template's cached spectral data
     ref_times = [reference_time(tpl, ref)]  # the machine's speed now (it varies by up to ~1.5x within a day)
     for seed, i, kind, style, npts, cseed in plan:
-        c = Generator(seed).case(i, kind=kind, style=style, n_points=npts)
+        c = Generator(seed).case(i, kind=kind, style=style, n_points=npts) if kind != "remeshed" else \
+            Generator(seed).case(i, kind=kind, style=style, n_vertices=npts)
         times = []
         for rep in range(max(1, a.repeat)):
             t0 = time.perf_counter()
@@ -91,7 +97,8 @@ def main():
           "| time / case (s, max) |")
     print("|---|---|---|---|---|---|---|")
     groups = [(f"cloud {n // 1000}k", lambda x, n=n: x[0] == "cloud" and x[2] == n) for n in (3000, 8000)] \
-        if a.sparse else [(k, lambda x, k=k: x[0] == k) for k in ("same", "remeshed", "cloud", "jointed")]
+        if a.sparse else [(f"remeshed, {n} vertices", lambda x, n=n: abs(x[2] - n) < 0.2 * n) for n in (600, 900)] \
+        if a.coarse else [(k, lambda x, k=k: x[0] == k) for k in ("same", "remeshed", "cloud", "jointed")]
     for kind, sel in groups:
         r = [x for x in rows if sel(x)]
         if not r:

@@ -1280,13 +1280,60 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
     ~0.05 s where no arm is doubtful, ~1 s where one is searched).
     """
     from .basis import _blas_single_thread
+    from .geometry import Shape, as_shape, clean
 
+    # a Shape that was never cleaned (no normals) is cleaned like any other input
+    shape = target if isinstance(target, Shape) and target.normals is not None else clean(as_shape(target))
+    fine = None if shared_topology and _shares_triangulation(template, shape) else _densified(shape)
     # small dense solves: single-threaded BLAS is several times faster than two spinning threads
     with _blas_single_thread():
-        return _correspond(template, target, k=k, landmarks=landmarks, refine=refine, seed=seed,
-                           max_basis_points=max_basis_points, n_hypotheses=n_hypotheses,
-                           n_registrations=n_registrations, shared_topology=shared_topology, progress=progress,
-                           hand_search=hand_search)
+        out = _correspond(template, shape if fine is None else fine, k=k, landmarks=landmarks, refine=refine,
+                          seed=seed, max_basis_points=max_basis_points, n_hypotheses=n_hypotheses,
+                          n_registrations=n_registrations, shared_topology=shared_topology, progress=progress,
+                          hand_search=hand_search)
+    return out if fine is None else _restricted(out, shape)
+
+
+# a mesh with fewer vertices (a low-poly character) is mapped through its midpoint subdivision, to at least
+# _DENSIFIED vertices (see _densified)
+_COARSE_MESH = 1000
+_DENSIFIED = 3000
+
+
+def _densified(shape):
+    """A coarse mesh (fewer than ``_COARSE_MESH`` vertices) subdivided at its edges' midpoints until it has
+    ``_DENSIFIED``, its own vertices first; None for a finer mesh or a point cloud. On a few hundred vertices
+    ~10 cm apart the geodesic rings and the registration's closest points have too little to hold on to (a
+    370-vertex figure: joints 34.5 -> 8.8 cm mean off, confidence 0.17 -> 0.61; 600-vertex remeshes 2.23 ->
+    1.05 cm). (Not finer meshes: the midpoints lie on the chords, off a curved surface — 1500-vertex remeshes
+    0.65 -> 0.70 cm.)"""
+    from .geometry import Shape, midpoint_subdivision, vertex_normals
+
+    if not shape.is_mesh or shape.n_points >= _COARSE_MESH:
+        return None
+    V, F = shape.points, shape.faces
+    for _ in range(4):  # (each step ~4x the vertices)
+        V, F = midpoint_subdivision(V, F)
+        if len(V) >= _DENSIFIED:
+            break
+    return Shape(points=V, faces=F, normals=vertex_normals(V, F), report=dict(shape.report),
+                 name=shape.name)
+
+
+def _restricted(out: "Correspondence", shape) -> "Correspondence":
+    """The correspondence of a mesh's subdivision (:func:`_densified`) for the mesh's own vertices (the first
+    ``shape.n_points`` of it)."""
+    from dataclasses import replace
+
+    n = shape.n_points
+    info = dict(out.info, densified=len(out.p2p))
+    P = shape.points
+    if "tips_target" in info:  # (the nearest own vertex of each tip)
+        info["tips_target"] = [int(np.argmin(np.einsum("ij,ij->i", P - q, P - q)))
+                               for q in out._target.points[np.asarray(info["tips_target"], np.int64)]]
+    return replace(out, p2p=out.p2p[:n], template_tri=out.template_tri[:n], template_bary=out.template_bary[:n],
+                   confidence=out.confidence[:n], template_points=out.template_points[:n], info=info,
+                   _target=shape, _bases={})
 
 
 def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_points, n_hypotheses, n_registrations,

@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 
 __all__ = [
     "GeometryError", "GeometryFileNotFoundError", "Shape", "load_geometry", "as_shape", "clean",
-    "units_hint", "farthest_point_sample", "vertex_normals", "face_normals", "vertex_areas",
+    "units_hint", "farthest_point_sample", "vertex_normals", "face_normals", "vertex_areas", "midpoint_subdivision",
     "mesh_components", "point_cloud_components", "estimate_point_normals", "orient_normals", "median_spacing",
     "SUPPORTED_EXTENSIONS",
 ]
@@ -534,6 +534,23 @@ def face_normals(points: np.ndarray, faces: np.ndarray, normalize: bool = True) 
         ln = np.linalg.norm(n, axis=1, keepdims=True)
         n = n / np.where(ln > 0, ln, 1.0)
     return n
+
+
+def midpoint_subdivision(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each triangle split in four at its edges' midpoints: (points, faces) with the input points first, in
+    their order and unmoved (one new point per edge), and the triangles' orientation kept."""
+    V = np.asarray(points, np.float64)
+    F = np.asarray(faces, np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or (F.size and (F.min() < 0 or
+                                                                                        F.max() >= len(V))):
+        raise GeometryError(f"midpoint_subdivision: expected (n, 3) points and (m, 3) faces indexing them, got "
+                            f"{V.shape} and {F.shape}")
+    corners = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])  # each face's edges 01, 12, 20
+    edges, inv = np.unique(np.sort(corners, axis=1), axis=0, return_inverse=True)
+    ab, bc, ca = (len(V) + inv.reshape(3, -1))
+    a, b, c = F.T
+    F2 = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return np.vstack([V, 0.5 * (V[edges[:, 0]] + V[edges[:, 1]])]), F2
 
 
 def vertex_areas(points: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -251,6 +251,24 @@ def test_a_jointed_mannequin_walking_maps_its_legs(tpl):
     assert e < 0.01, f"{e * 100:.1f} cm"  # measured 0.30 cm
 
 
+def test_a_coarse_mesh_is_mapped_through_its_subdivision(tpl):
+    """A 600-vertex remesh: mapped through its midpoint subdivision (its own vertices first), the answer given
+    for its own vertices; a finer mesh is mapped as it is."""
+    c = Generator(0).case(2, kind="remeshed", style="raised", n_vertices=600)
+    sh = clean(as_shape(c.points, c.faces))
+    assert sh.n_points < 1000
+    cor = correspond(tpl, sh, seed=2, shared_topology=False)
+    assert cor.info["densified"] >= 3000
+    assert len(cor.p2p) == len(cor.confidence) == len(cor.template_points) == sh.n_points
+    assert cor.template_bary.shape == (sh.n_points, 3) and max(cor.info["tips_target"]) < sh.n_points
+    e = np.linalg.norm(cor.template_points - c.template_points[sh.index_map], axis=1).mean()
+    assert e < 0.015, f"{e * 100:.1f} cm"
+    assert cor.basis_target.evecs.shape[0] == sh.n_points and cor.C.shape[0] == cor.C.shape[1]  # (its own points)
+    fine = Generator(0).case(2, kind="remeshed", style="raised", n_vertices=5000)
+    assert "densified" not in correspond(tpl, clean(as_shape(fine.points, fine.faces)), seed=2,
+                                         shared_topology=False).info
+
+
 def test_relatives_of_a_labelling():
     """The facing test's relatives: mirror (hands and feet swapped), feet swapped, hands swapped; a dropped hand
     (-1) matches any, the head must agree."""

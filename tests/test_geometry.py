@@ -651,3 +651,28 @@ def test_rig_accepts_the_target_already_cleaned(tpl):
         rig(raw, tpl, cleaned=clean(as_shape(c.points[:1000])).points)
     with pytest.raises(ValueError, match="cleaned"):
         rig(as_shape(c.points[:1000]), tpl, cleaned=clean(raw))
+
+
+def test_midpoint_subdivision_keeps_the_points_and_the_orientation():
+    """Each triangle in four: the input points first and unmoved, one new point per edge (its midpoint), the
+    surface, its area and its orientation unchanged; bad input named."""
+    from o3dskin.geometry import GeometryError, face_normals, midpoint_subdivision
+
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])  # a tetrahedron, outward
+    V2, F2 = midpoint_subdivision(V, F)
+    assert len(V2) == 4 + 6 and len(F2) == 16
+    np.testing.assert_array_equal(V2[:4], V)
+    mids = {tuple(np.round(0.5 * (V[i] + V[j]), 9)) for i in range(4) for j in range(i + 1, 4)}
+    assert {tuple(np.round(p, 9)) for p in V2[4:]} == mids
+
+    def area(P, T):
+        return 0.5 * np.linalg.norm(face_normals(P, T, normalize=False), axis=1).sum()
+
+    np.testing.assert_allclose(area(V2, F2), area(V, F))
+    # every small triangle faces the way of the triangle it came from
+    n0 = face_normals(V, F)
+    n2 = face_normals(V2, F2).reshape(4, len(F), 3)
+    assert np.all(np.einsum("fd,kfd->kf", n0, n2) > 0.99)
+    with pytest.raises(GeometryError, match="midpoint_subdivision"):
+        midpoint_subdivision(V, F + 4)
