@@ -143,14 +143,15 @@ def main(argv=None) -> None:
                       f"{dt:.1f} s", flush=True)
     if not rows:
         return
-    print("\n| character | kind | targets | joint error mean (cm) | max (cm, mean of per-target) | targets with a "
-          "gross joint | confidence (mean) | time (s, median) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("\n| character | kind | targets | joint error mean (cm) | median target's mean (cm) | max (cm, mean of "
+          "per-target) | targets with a gross joint | confidence (mean) | time (s, median) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for ch in sorted({r["char"] for r in rows}):
         for kind in ("mesh", "cloud"):
             s = [r for r in rows if r["char"] == ch and r["kind"] == kind]
             if s:
                 print(f"| {ch} | {kind} | {len(s)} | {np.mean([r['mean'] for r in s]):.1f} | "
+                      f"{np.median([r['mean'] for r in s]):.1f} | "
                       f"{np.mean([r['max'] for r in s]):.1f} | {sum(r['gross'] > 0 for r in s)} | "
                       f"{np.mean([r['conf'] for r in s]):.2f} | {np.median([r['time'] for r in s]):.1f} |")
 
