@@ -1304,8 +1304,8 @@ def _densified(shape):
     """A coarse mesh (fewer than ``_COARSE_MESH`` vertices) subdivided at its edges' midpoints until it has
     ``_DENSIFIED``, its own vertices first; None for a finer mesh or a point cloud. On a few hundred vertices
     ~10 cm apart the geodesic rings and the registration's closest points have too little to hold on to (a
-    370-vertex figure: joints 34.5 -> 8.8 cm mean off, confidence 0.17 -> 0.61; 600-vertex remeshes 2.23 ->
-    1.05 cm). (Not finer meshes: the midpoints lie on the chords, off a curved surface — 1500-vertex remeshes
+    370-vertex figure's joints 21.7 -> 7.3 cm mean off, confidence 0.21 -> 0.59; 600-vertex remeshes 2.37 ->
+    0.89 cm). (Not finer meshes: the midpoints lie on the chords, off a curved surface — 1500-vertex remeshes
     0.65 -> 0.70 cm.)"""
     from .geometry import Shape, midpoint_subdivision, vertex_normals
 
@@ -1341,12 +1341,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     import time
 
     from .fitting import relative_from_world, world_from_relative
-    from .geometry import Shape, as_shape, clean
     from .skeleton import axis_angle_to_matrix, matrix_to_axis_angle
 
     t0 = time.perf_counter()
-    # a Shape that was never cleaned (no normals) is cleaned like any other input
-    shape = target if isinstance(target, Shape) and target.normals is not None else clean(as_shape(target))
+    shape = target  # (cleaned: :func:`correspond`)
     P = shape.points
     n = len(P)
     nrm = shape.normals
