@@ -532,6 +532,9 @@ _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all re
 _SECOND_OPINIONS = 3
 _LOOKS_AHEAD = 2  # second opinions registered beside the choice's refinement (stopped if the map is not doubtful)
 _OPINION_ROUNDS = 2  # rounds of second opinions while the map stays doubtful
+# an alternative replaces the choice only where it explains the target better by this much (mean confidence): a
+# jointed mannequin's fighting stance took a crossed-legs labelling on 0.4997 against 0.4964
+_OPINION_MARGIN = 0.005
 # mean confidence below which the tips are labelled afresh from an axes-only registration (every map of 108
 # dense benchmark targets was judged >= 0.70; a raised-arms scan whose left hand is lost in a hole and whose right
 # hand rests on the head, 0.55 at 57 cm off, is 8 cm off relabelled)
@@ -1676,16 +1679,16 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r2 = reg.with_state(lk[0])
         return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
 
-    def better_look(q_ref, xs, looked, c, fin, key):
+    def better_look(q_ref, xs, looked, c, fin, key, margin=0.0):
         """Among the labellings ``xs`` (registered: ``looked``), the one that explains the target sample better
-        than ``q_ref``, refined; it replaces (``c``, ``fin``) if its mean confidence is higher."""
+        than ``q_ref``, refined; it replaces (``c``, ``fin``) if its mean confidence is higher (by ``margin``)."""
         qs = [lk[3] for lk in looked]
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
         if qs[j] > q_ref:
             f2 = looked[j][4] if looked[j][4] is not None else refined_look(looked[j])
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
-            if f2["conf"].mean() > fin["conf"].mean():
+            if f2["conf"].mean() > fin["conf"].mean() + margin:
                 return xs[j], f2
         return c, fin
 
@@ -1744,7 +1747,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             scores = [float(f["conf"].mean()) for f in [fin] + others]
             info[key] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
             j = int(np.argmax(scores))
-            if j > 0:
+            if j > 0 and scores[j] > scores[0] + _OPINION_MARGIN:
                 c, fin = alts[j - 1], others[j - 1]
         elif alts:
             # (not refined on their threads as they finish, as the hand looks are: three alternatives on two
@@ -1752,7 +1755,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             q_ref = float(explained(fin["posed"], look_idx)[0].mean())
             rest = iter(fork_map(look, [x for j, x in enumerate(alts) if j not in pre], _WORKERS, fork=False))
             looked = [pre[j] if j in pre else next(rest) for j in range(len(alts))]
-            c, fin = better_look(q_ref, alts, looked, c, fin, key)
+            c, fin = better_look(q_ref, alts, looked, c, fin, key, _OPINION_MARGIN)
         return c, fin
 
     if conf0 < _SECOND_OPINION_BELOW:

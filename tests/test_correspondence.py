@@ -392,7 +392,9 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     cor = correspond(tpl, sh, shared_topology=False)  # every alternative refined in full
     so = cor.info["second_opinion"]
     n_alt = (len(so) - 1) // 2
-    assert n_alt >= 1 and cor.info["judged_confidence"] == pytest.approx(max(so[: n_alt + 1]), abs=1e-4)
+    best = max(so[: n_alt + 1])  # (an alternative replaces the choice only if better by the margin)
+    kept = best if best > so[0] + corr_mod._OPINION_MARGIN else so[0]
+    assert n_alt >= 1 and cor.info["judged_confidence"] == pytest.approx(kept, abs=1e-4)
     e = _err(cor, tpl.vertices[sh.index_map])
     assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"
     monkeypatch.setattr(corr_mod, "_FULL_OPINION_BELOW", 0.0)
@@ -426,6 +428,20 @@ def test_doubtful_map_gets_second_opinions(tpl):
                                      * np.array([-1.0, 1.0, 1.0]), axis=1) < e)
     assert len(cor.info["second_opinion"]) >= 2 * 3 + 1  # scores of the choice and 3 alternatives, their ids
     assert flipped < 0.05 and e.mean() < 0.015, f"mean {e.mean() * 100:.1f} cm, {flipped:.0%} flipped"
+
+
+def test_a_second_opinion_must_explain_the_target_better_by_a_margin(tpl, monkeypatch):
+    """An alternative within ``_OPINION_MARGIN`` of the choice's mean confidence does not replace it (a jointed
+    mannequin's fighting stance took a crossed-legs labelling on 0.4997 against 0.4964): with the margin raised
+    beyond any gain, the walk frame above keeps its first, wrong map."""
+    import o3dskin.correspondence as corr_mod
+
+    monkeypatch.setattr(corr_mod, "_OPINION_MARGIN", 1.0)
+    c = Generator(7).case(11, kind="cloud", style="walk")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=11)
+    assert cor.info["judged_confidence"] == pytest.approx(cor.info["second_opinion"][0], abs=1e-4)
+    assert _err(cor, c.template_points[sh.index_map]).mean() > 0.05  # (8.9 cm)
 
 
 def test_dropped_hand_looked_at_again(tpl):
