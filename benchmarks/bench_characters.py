@@ -31,6 +31,7 @@ from o3dskin.gltf import read_rigged_glb  # noqa: E402
 from o3dskin.lbs import lbs  # noqa: E402
 from o3dskin.rig import rig  # noqa: E402
 from o3dskin.skeleton import forward_kinematics  # noqa: E402
+from o3dskin.synth import surface_samples  # noqa: E402
 from o3dskin.template import load_template  # noqa: E402
 
 # the template's (game_engine) bones whose heads are the key joints, by role
@@ -94,13 +95,9 @@ def targets(g, frames: int):
 
 
 def as_cloud(V, F, n: int, rng) -> np.ndarray:
-    """``n`` points on the mesh (area-weighted), 2 mm Gaussian noise."""
-    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    t = rng.choice(len(F), n, p=a / a.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    X = V[F[t, 0]] + u[:, None] * (V[F[t, 1]] - V[F[t, 0]]) + v[:, None] * (V[F[t, 2]] - V[F[t, 0]])
+    """``n`` points on the mesh (area-uniform), 2 mm Gaussian noise."""
+    tri, bary = surface_samples(V, F, n, rng)
+    X = np.einsum("nk,nkd->nd", bary, V[F[tri]])
     return X + rng.normal(scale=0.002, size=X.shape)
 
 

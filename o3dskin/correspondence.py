@@ -1287,7 +1287,9 @@ def correspond(template: Template, target, *, k: int = 50, landmarks=None, refin
 
     # a Shape that was never cleaned (no normals) is cleaned like any other input
     shape = target if isinstance(target, Shape) and target.normals is not None else clean(as_shape(target))
-    fine = None if shared_topology and _shares_triangulation(template, shape) else _densified(shape)
+    coarse = shape.is_mesh and shape.n_points < _COARSE_MESH and not (shared_topology and
+                                                                    _shares_triangulation(template, shape))
+    fine = _densified(shape) if coarse else None
     # small dense solves: single-threaded BLAS is several times faster than two spinning threads
     with _blas_single_thread():
         out = _correspond(template, shape if fine is None else fine, k=k, landmarks=landmarks, refine=refine,
@@ -1305,15 +1307,13 @@ _DENSIFIED = 3000
 
 def _densified(shape):
     """A coarse mesh (fewer than ``_COARSE_MESH`` vertices) subdivided at its edges' midpoints until it has
-    ``_DENSIFIED``, its own vertices first; None for a finer mesh or a point cloud. On a few hundred vertices
+    ``_DENSIFIED``, its own vertices first. On a few hundred vertices
     ~10 cm apart the geodesic rings and the registration's closest points have too little to hold on to (a
     370-vertex figure's joints 21.7 -> 7.3 cm mean off, confidence 0.21 -> 0.59; 600-vertex remeshes 2.37 ->
     0.89 cm). (Not finer meshes: the midpoints lie on the chords, off a curved surface — 1500-vertex remeshes
     0.65 -> 0.70 cm.)"""
     from .geometry import Shape, midpoint_subdivision, vertex_normals
 
-    if not shape.is_mesh or shape.n_points >= _COARSE_MESH:
-        return None
     V, F = shape.points, shape.faces
     for _ in range(4):  # (each step ~4x the vertices)
         V, F = midpoint_subdivision(V, F)

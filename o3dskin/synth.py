@@ -34,6 +34,7 @@ from .skeleton import axis_angle_to_matrix, forward_kinematics, matrix_to_axis_a
 from .template import MACRO_PARAMS, RACE_PARAMS, MakeHumanModel, Template
 
 KINDS = ("same", "remeshed", "cloud")
+ALL_KINDS = KINDS + ("jointed",)  # (``jointed`` only when asked for)
 
 
 @dataclass
@@ -302,8 +303,8 @@ class Generator:
              n_points: int | None = None, noise: float | None = None, holes: int | None = None,
              yaw: float | None = None, offset=None, n_vertices: int | None = None) -> Case:
         """Case number ``index`` of this seed; any argument left None is drawn at random (deterministically)."""
-        if kind is not None and kind not in KINDS + ("jointed",):
-            raise ValueError(f"unknown kind {kind!r}; choose one of {', '.join(KINDS + ('jointed',))}")
+        if kind is not None and kind not in ALL_KINDS:
+            raise ValueError(f"unknown kind {kind!r}; choose one of {', '.join(ALL_KINDS)}")
         if style is not None and style not in STYLES:
             raise ValueError(f"unknown pose style {style!r}; choose one of {', '.join(STYLES)}")
         if n_points is not None and not (100 <= int(n_points) <= 5_000_000):
