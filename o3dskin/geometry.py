@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 __all__ = [
     "GeometryError", "GeometryFileNotFoundError", "Shape", "load_geometry", "as_shape", "clean",
     "units_hint", "farthest_point_sample", "vertex_normals", "face_normals", "vertex_areas", "midpoint_subdivision",
-    "mesh_components", "point_cloud_components", "estimate_point_normals", "orient_normals", "median_spacing",
+    "mesh_components", "point_cloud_components", "estimate_point_normals", "orient_normals", "outside_evidence", "median_spacing",
     "SUPPORTED_EXTENSIONS",
 ]
 
@@ -680,14 +680,44 @@ def _pca_normals(points: np.ndarray, neighbours: np.ndarray, idx: np.ndarray, ch
         m = rel.shape[1] + 1
         mu = rel.sum(1) / m
         x, y, z = rel[..., 0], rel[..., 1], rel[..., 2]
-        cov = np.empty((len(rel), 3, 3))
-        for (a, b), (u, v) in zip(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)),
-                                  ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))):
-            cov[:, a, b] = cov[:, b, a] = np.einsum("ij,ij->i", u, v)
-        cov -= m * mu[:, :, None] * mu[:, None, :]
-        _, vec = np.linalg.eigh(cov)
-        out[s:s + chunk] = vec[:, :, 0]
+        cov = []
+        for (u, v), (i, j) in zip(((x, x), (y, y), (z, z), (x, y), (x, z), (y, z)),
+                                  ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+            cov.append(np.einsum("ij,ij->i", u, v) - m * mu[:, i] * mu[:, j])
+        out[s:s + chunk] = smallest_eigenvectors(*cov)
     return out
+
+
+def smallest_eigenvectors(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, e: np.ndarray,
+                          f: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors (n, 3) of the smallest eigenvalue of the symmetric 3x3 matrices [[a, d, e], [d, b, f],
+    [e, f, c]] (each argument (n,)), in closed form: the eigenvalue by the trigonometric solution of the
+    characteristic cubic, the vector as the longest cross product of two rows of (matrix - eigenvalue I). The
+    same directions as ``np.linalg.eigh``'s to rounding (~1e-8 rad; a repeated smallest eigenvalue: one vector of
+    its plane) at ~5x less time; signs arbitrary (a normal's orientation is decided after)."""
+    q = (a + b + c) / 3.0
+    aq, bq, cq = a - q, b - q, c - q
+    p = np.sqrt((aq * aq + bq * bq + cq * cq + 2.0 * (d * d + e * e + f * f)) / 6.0)
+    ps = np.where(p > 0, p, 1.0)
+    half_det = (aq * (bq * cq - f * f) - d * (d * cq - f * e) + e * (d * f - bq * e)) / (2.0 * ps ** 3)
+    lam = q + 2.0 * p * np.cos(np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0 + 2.0 * np.pi / 3.0)
+    r0 = np.stack([a - lam, d, e], 1)
+    r1 = np.stack([d, b - lam, f], 1)
+    r2 = np.stack([e, f, c - lam], 1)
+    crosses = np.stack([_cross3(r0, r1), _cross3(r0, r2), _cross3(r1, r2)])  # (3, n, 3)
+    sq = np.einsum("knj,knj->kn", crosses, crosses)
+    best = np.argmax(sq, axis=0)
+    cols = np.arange(len(a))
+    v, ln = crosses[best, cols], sq[best, cols]
+    flat = ln <= 0  # (a multiple of the identity: every direction is an eigenvector)
+    v[flat], ln[flat] = (0.0, 0.0, 1.0), 1.0
+    return v / np.sqrt(ln)[:, None]
+
+
+def _cross3(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of two (n, 3) arrays (np.cross's per-call overhead left out)."""
+    return np.stack([u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1], u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2],
+                     u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]], 1)
 
 
 def units_hint(shape: Any) -> float:
@@ -918,7 +948,7 @@ def _directions26() -> np.ndarray:
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarray, *,
-                   off_plane: float = 1.0) -> np.ndarray:
+                   off_plane: float = 1.0, evidence: np.ndarray | None = None) -> np.ndarray:
     """Consistently oriented, outward copy of unoriented ``normals`` (n, 3) of ``points`` (n, 3).
 
     Hoppe's minimum spanning tree over the ``neighbours`` graph ((n, k) indices; entries equal to the row's own
@@ -927,7 +957,16 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     the inner thighs) leaves the tangent planes and costs more, so the orientation rarely crosses between two
     facing surfaces. Each point's sign is the product of the signs along its tree path (pointer jumping,
     vectorised). Each connected part of the graph is turned outward by its own vote (:func:`_outward_vote`);
-    parts under ``max(100, 1%)`` of the points follow their nearest point of the larger parts."""
+    parts under ``max(100, 1%)`` of the points follow their nearest point of the larger parts.
+
+    ``evidence`` (n,): per point +1 where its normal (as given) is known to point outward, -1 inward, 0 unknown
+    (:func:`outside_evidence`). Each part with evidence is then oriented by it instead: the signs s minimising
+    sum over edges w_ij (s_i - sigma_ij s_j)^2 + sum over evidenced points (s_i - e_i)^2 (sigma_ij the sign of
+    n_i . n_j, w_ij = exp(-(cost / 0.3)^2) of the edge cost above: a signed graph Laplacian, solved by conjugate
+    gradients), the tree's own signs weighing _TREE_PRIOR per point where there is no evidence (there they
+    decide): no single tree edge across a gap flips a whole region — the tree's failure on real characters'
+    clouds (a clothed body's normals 83% inward: 26% with evidence; a jointed mannequin's 35%: 23%). Without
+    any evidence: the tree and its vote."""
     from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
 
     P = np.asarray(points, np.float64)
@@ -952,6 +991,18 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     ni, nj = N[i], N[j]
     w = (1.0 - np.abs(np.einsum("ij,ij->i", ni, nj))
          + 0.5 * off_plane * (np.abs(np.einsum("ij,ij->i", ni, e)) + np.abs(np.einsum("ij,ij->i", nj, e))))
+    if evidence is not None:
+        ev = np.asarray(evidence, np.float64).ravel()
+        if ev.shape != (n,):
+            raise GeometryError(f"orient_normals: evidence must have one value per point ({n}), got {ev.shape}")
+        ev = np.sign(ev)
+        if not np.any(ev):
+            return orient_normals(P, N, nb, off_plane=off_plane)
+        # the tree's answer is a weak prior everywhere (where the evidence is sparse it decides)
+        tree = np.sign(np.einsum("ij,ij->i", orient_normals(P, N, nb, off_plane=off_plane), N))
+        weight = np.where(ev != 0, 1.0, _TREE_PRIOR)
+        sg = _evidence_signs(i, j, w, np.sign(np.einsum("ij,ij->i", ni, nj)), np.where(ev != 0, ev, tree), weight)
+        return N * sg[:, None]
     # (the graph is read as undirected: an edge listed both ways counts once)
     T = minimum_spanning_tree(sp.csr_matrix((w + 1e-9, (i, j)), shape=(n, n)))
     ncomp, lab = connected_components(T, directed=False)
@@ -991,6 +1042,129 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
         agree = np.sign(np.einsum("ij,ij->i", out[small], out[bi[near]]))
         vote = np.bincount(lab[small], weights=agree, minlength=ncomp)
         out[small] *= np.where(vote[lab[small]] < 0, -1.0, 1.0)[:, None]
+    return out
+
+
+_EVIDENCE_SCALE = 0.3  # edge cost (tangent planes apart + off-plane) at which an edge's weight falls to 1/e
+_TREE_PRIOR = 0.005  # weight of the tree's own sign per point (evidence: 1 per point)
+
+
+def _evidence_signs(i: np.ndarray, j: np.ndarray, cost: np.ndarray, sigma: np.ndarray, e: np.ndarray,
+                    weight: np.ndarray) -> np.ndarray:
+    """:func:`orient_normals`' evidence solve on the edges (i, j) (their ``cost``, ``sigma`` = the sign of
+    n_i . n_j): each point's sign, given the signs ``e`` asked for with ``weight``."""
+    from scipy.sparse.linalg import cg
+
+    n = len(e)
+    w = np.exp(-(cost / _EVIDENCE_SCALE) ** 2)
+    # (each listed edge counts once each way: a pair listed both ways counts twice, as in the tree's costs)
+    r, c = np.concatenate([i, j]), np.concatenate([j, i])
+    W = sp.csr_matrix((0.5 * np.concatenate([w * sigma, w * sigma]), (r, c)), shape=(n, n))
+    deg = 0.5 * np.bincount(r, weights=np.concatenate([w, w]), minlength=n)
+    diag = deg + weight
+    A = (sp.diags(diag) - W).tocsr()
+    x, _ = cg(A, weight * e, rtol=1e-3, maxiter=max(1000, n // 10), M=sp.diags(1.0 / diag))
+    return np.where(x >= 0, 1.0, -1.0)
+
+
+_PROBE_VOXEL = 1.5  # evidence voxels: x the median distance to the 8th nearest point (a closed sampled surface)
+_PROBE_STEPS = 2.5  # ... and how many of them along the normal each way the inside / outside is read
+_PROBE_GRID = 150_000  # voxels in the cloud's box at most
+
+
+def outside_evidence(points: np.ndarray, normals: np.ndarray, cloud: np.ndarray | None = None,
+                     voxel: float | None = None) -> np.ndarray:
+    """Per point of ``points`` (n, 3) with unoriented ``normals`` (n, 3): +1 where its normal points out of the
+    shape ``cloud`` (default: the points themselves) samples, -1 where it points in, 0 where that cannot be
+    told.
+
+    The cloud's voxels (size ``voxel``, default 1.5 x the median distance to the 8th nearest point: the sampled
+    surface closed; at most _PROBE_GRID voxels in its box) are dilated by one; the free voxels connected to the
+    grid's border are the outside, the other free voxels the enclosed inside. A point's evidence is read 2.5
+    voxels along its normal both ways: outside on one side and enclosed on the other. Where holes let the
+    outside in (a scan's), the inward probe meets the surface again (a thin part, a limb) or lands in another
+    part's voxels (an arm against the torso), nothing is told: on generated scans with holes 2-34% of the points
+    get evidence, on real characters' closed clouds 11-28%, on a closed shell 73%; with true normals none of it
+    was wrong."""
+    Q = np.asarray(points, np.float64)
+    Nq = np.asarray(normals, np.float64)
+    X = Q if cloud is None else np.asarray(cloud, np.float64)
+    if Q.ndim != 2 or Q.shape[1] != 3 or Nq.shape != Q.shape or X.ndim != 2 or X.shape[1] != 3 or len(X) < 9:
+        raise GeometryError(f"outside_evidence: expected (n, 3) points and normals and a cloud of >= 9 points, got "
+                            f"{Q.shape}, {Nq.shape}, {X.shape}")
+    if voxel is None:
+        probe = X if len(X) <= 20_000 else X[np.random.default_rng(0).choice(len(X), 20_000, replace=False)]
+        d8 = cKDTree(X).query(probe, k=9, workers=-1)[0][:, -1]
+        voxel = _PROBE_VOXEL * float(np.median(d8))
+    ext = X.max(0) - X.min(0)
+    # (at most ~_PROBE_GRID voxels in the box: a finer grid costs more than it tells)
+    h = max(float(voxel), float(np.prod(ext + 1e-12) / _PROBE_GRID) ** (1.0 / 3.0))
+    if not np.isfinite(h) or h <= 0:
+        return np.zeros(len(Q))
+    pad = int(np.ceil(_PROBE_STEPS)) + 3
+    lo = X.min(0) - pad * h
+    dims = np.floor((X.max(0) - lo) / h).astype(np.int64) + pad + 1
+    occ = np.zeros(dims, bool)
+    cell = np.floor((X - lo) / h).astype(np.int64)
+    occ[cell[:, 0], cell[:, 1], cell[:, 2]] = True
+    grown = occ.copy()  # dilated by one voxel (26 neighbours): small gaps between samples closed
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                src = occ[max(dx, 0):dims[0] + min(dx, 0), max(dy, 0):dims[1] + min(dy, 0),
+                          max(dz, 0):dims[2] + min(dz, 0)]
+                grown[max(-dx, 0):dims[0] + min(-dx, 0), max(-dy, 0):dims[1] + min(-dy, 0),
+                      max(-dz, 0):dims[2] + min(-dz, 0)] |= src
+    outside = _outside_of(~grown)
+    enclosed = ~grown & ~outside  # free space the outside does not reach: a closed body's inside
+
+    def state(Y):  # 1 outside, -1 enclosed, 0 in the sampled surface's voxels
+        c = np.clip(np.floor((Y - lo) / h).astype(np.int64), 0, dims - 1)
+        return outside[c[:, 0], c[:, 1], c[:, 2]].astype(np.int8) - enclosed[c[:, 0], c[:, 1], c[:, 2]]
+
+    # outside on one side, inside on the other: where holes let the outside in (a scan's), or the inward probe
+    # meets the surface again (a thin part), nothing is told
+    fwd, back = state(Q + _PROBE_STEPS * h * Nq), state(Q - _PROBE_STEPS * h * Nq)
+    return np.where((fwd == 1) & (back == -1), 1.0, np.where((back == 1) & (fwd == -1), -1.0, 0.0))
+
+
+def _evidence_voxel(points: np.ndarray, neighbours: np.ndarray) -> float:
+    """:func:`outside_evidence`'s voxel from a cloud's sorted nearest neighbours ((n, k >= 8), self excluded)."""
+    rows = np.arange(len(points)) if len(points) <= 20_000 else \
+        np.random.default_rng(0).choice(len(points), 20_000, replace=False)
+    d8 = np.linalg.norm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows], axis=1)
+    return _PROBE_VOXEL * float(np.median(d8))
+
+
+def _outside_of(free: np.ndarray, max_sweeps: int = 60) -> np.ndarray:
+    """The free voxels of a 3D grid connected to its border (a flood fill): each sweep along an axis spreads
+    the outside through whole runs of free voxels (a run touching the outside is outside), the axes in turn until
+    nothing changes (a body's outside: 10-30 sweeps of a few milliseconds)."""
+    shape = free.shape
+    # each axis's lines as rows (copies made once), the runs of free voxels numbered along them
+    lines = [np.ascontiguousarray(np.moveaxis(free, ax, -1)).reshape(-1, shape[ax]) for ax in range(3)]
+    runs = [np.cumsum(~F, axis=1, dtype=np.int32) + (np.arange(len(F), dtype=np.int32) * (F.shape[1] + 1))[:, None]
+            for F in lines]
+    out = np.zeros(shape, bool)
+    for ax in range(3):  # the border
+        idx = [slice(None)] * 3
+        for end in (0, -1):
+            idx[ax] = end
+            out[tuple(idx)] = free[tuple(idx)]
+    count, stale = int(np.count_nonzero(out)), 0
+    for sweep in range(max_sweeps):
+        ax = sweep % 3
+        F, run = lines[ax], runs[ax]
+        O = np.moveaxis(out, ax, -1).reshape(F.shape)
+        hit = np.zeros(run.size + len(F), bool)
+        hit[run[O]] = True
+        new = F & hit[run]
+        out = np.moveaxis(new.reshape(np.moveaxis(out, ax, -1).shape), -1, ax)
+        grown = int(np.count_nonzero(new))
+        stale = stale + 1 if grown == count else 0
+        count = grown
+        if stale == 3:  # three axes in a row without a new voxel
+            break
     return out
 
 
@@ -1052,6 +1226,7 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
 _ORIENT_K = 10  # neighbours per point in the orientation graph
 _NORMAL_K = 16  # neighbours (besides the point) of a tangent plane's PCA
 _DENSE_NORMALS = 120_000  # clouds with more points get their normals from voxel centroids
+_EVIDENCE_ENOUGH = 0.2  # share of points with outside evidence from which the extreme points' vote is not asked
 
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
@@ -1083,14 +1258,18 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
         report["normals"] = f"estimated (PCA of {neighbours.shape[1] + 1} nearest points)"
         # consistent orientation (Hoppe's minimum spanning tree, :func:`orient_normals`), on a voxel-grid
         # subsample for large clouds; every point then follows a nearby sample point
+        # which way is out, where the cloud says so (:func:`outside_evidence`), decides the orientation of each
+        # part it reaches; the tree (and a vote of extreme points) only where it says nothing
         normals = estimate_point_normals(points, neighbours)
         if n <= orient_max:
-            normals = orient_normals(points, normals, neighbours[:, :_ORIENT_K])
+            ev = outside_evidence(points, normals, voxel=_evidence_voxel(points, neighbours))
+            normals = orient_normals(points, normals, neighbours[:, :_ORIENT_K], evidence=ev)
         else:
             sub = _voxel_representatives(points, orient_max)
             Q = points[sub]
             tq = cKDTree(Q)
-            sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1])
+            ev = outside_evidence(Q, normals[sub], points, voxel=_evidence_voxel(points, neighbours))
+            sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1], evidence=ev)
             nb = _query_coherent(tq, points, 4)[1]
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
             # avoids copying the orientation from the opposite side of thin parts
@@ -1101,10 +1280,14 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             normals *= sg[:, None]
     vs = np.arange(n) if n <= 200_000 else np.linspace(0, n - 1, 200_000).astype(np.int64)
     vote = _outward_vote(points[vs], normals[vs])
-    if vote < 0:
-        normals = -normals
+    evidenced = 0.0
+    if not use_given:
+        evidenced = float(np.mean(ev != 0))
+        report["outside_evidence"] = round(evidenced, 4)  # (the share of points it decided)
+    if vote < 0 and evidenced < _EVIDENCE_ENOUGH:  # (with enough evidence the outside said which way is out)
+        normals, vote = -normals, -vote
         report["normals_flipped_outward"] = True
-    report["outward_vote"] = round(abs(vote), 4)
+    report["outward_vote"] = round(vote, 4)
     return normals
 
 

@@ -523,6 +523,42 @@ def test_pca_normals_on_two_threads_are_the_one_thread_ones(monkeypatch):
     assert np.array_equal(split, single)
 
 
+def test_smallest_eigenvectors_match_eigh():
+    """The closed-form smallest eigenvector of symmetric 3x3 matrices (the PCA normals' solver): the direction
+    numpy's eigh gives wherever the smallest eigenvalue is separated, unit length, an eigenvector of a repeated
+    smallest eigenvalue otherwise (identity, zero, rank-one and flat covariances included)."""
+    from o3dskin.geometry import smallest_eigenvectors
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(20000, 3, 3))
+    X = X + np.transpose(X, (0, 2, 1))
+    # covariance-like ones too: flat neighbourhoods (one tiny eigenvalue), thin ones, scales from 1e-8 to 1e2
+    Y = rng.normal(size=(20000, 17, 3)) * rng.uniform(0.0, 1.0, (20000, 1, 3)) ** 3
+    Y *= 10.0 ** rng.uniform(-4, 1, (20000, 1, 1))
+    C = np.concatenate([X, np.einsum("nki,nkj->nij", Y, Y)])
+    w, V = np.linalg.eigh(C)
+    v = smallest_eigenvectors(C[:, 0, 0], C[:, 1, 1], C[:, 2, 2], C[:, 0, 1], C[:, 0, 2], C[:, 1, 2])
+    assert np.allclose(np.linalg.norm(v, axis=1), 1.0)
+    gap = (w[:, 1] - w[:, 0]) / np.maximum(np.abs(w).max(1), 1e-300)
+    sep = gap > 1e-4
+    assert sep.mean() > 0.95
+    assert np.all(np.abs(np.sum(v[sep] * V[sep, :, 0], 1)) > 1.0 - 1e-9)
+    # everywhere: an eigenvector of the smallest eigenvalue, to rounding of the matrix's scale
+    res = np.einsum("nij,nj->ni", C, v) - w[:, :1] * v
+    assert np.all(np.linalg.norm(res, axis=1) <= 1e-6 * np.abs(w).max(1) + 1e-300)
+    for M, plane in ((np.eye(3), None), (np.zeros((3, 3)), None), (np.diag([1.0, 1.0, 0.0]), [0, 0, 1]),
+                     (np.diag([0.0, 2.0, 2.0]), [1, 0, 0]), (np.diag([2.0, 1.0, 1.0]), "yz"),
+                     (np.outer([1.0, 2.0, 2.0], [1.0, 2.0, 2.0]), "perp")):
+        u = smallest_eigenvectors(*[np.array([M[i, j]]) for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))])[0]
+        assert np.isclose(np.linalg.norm(u), 1.0)
+        if plane == "yz":
+            assert abs(u[0]) < 1e-9
+        elif plane == "perp":
+            assert abs(u @ [1.0, 2.0, 2.0]) < 1e-9
+        elif plane is not None:
+            assert abs(abs(u @ plane) - 1.0) < 1e-12
+
+
 def _shell(n, axes, seed):
     u = np.random.default_rng(seed).standard_normal((n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
@@ -546,6 +582,45 @@ def test_orient_normals_does_not_cross_a_thin_gap():
     plain = orient_normals(p, n0, nb[:, :10], off_plane=0.0)
     assert np.mean(np.einsum("ij,ij->i", plain, true_n) > 0) < 0.9
     assert np.array_equal(np.abs(out), np.abs(n0))  # signs changed only
+
+
+def test_outside_evidence_reads_which_way_is_out():
+    """A closed noisy shell: most points are told outward for their outward normal (and inward for the flipped
+    one), almost never wrong (measured 73%, none wrong); an open half-shell lets the outside in on both sides:
+    hardly any evidence, none wrong (an earlier rule, inward wherever the outward probe was not outside, was
+    wrong for 8.5% of the dome)."""
+    from o3dskin.geometry import outside_evidence
+
+    rng = np.random.default_rng(7)
+    p, true_n = _shell(6000, np.array([0.3, 0.2, 0.12]), 5)
+    p = p + rng.normal(0.0, 0.001, p.shape)
+    ev = outside_evidence(p, true_n)
+    assert np.mean(ev == 1) > 0.6 and np.mean(ev == -1) < 0.005, (np.mean(ev == 1), np.mean(ev == -1))
+    assert np.array_equal(outside_evidence(p, -true_n), -ev)
+    half = p[:, 2] > 0.03
+    ev_open = outside_evidence(p[half], true_n[half])
+    assert np.mean(ev_open != 0) < 0.2 and np.mean(ev_open == -1) < 0.01
+
+
+def test_orient_normals_by_evidence_outweighs_wrong_votes():
+    """Evidence for half the points, 15% of it wrong: the signed-Laplacian solve still turns (nearly) every
+    normal outward (a vote is outweighed by its neighbours'); no evidence at all: the tree's own answer."""
+    from o3dskin.geometry import _knn, estimate_point_normals, orient_normals
+
+    rng = np.random.default_rng(8)
+    p, true_n = _shell(6000, np.array([0.3, 0.2, 0.12]), 6)
+    p = p + rng.normal(0.0, 0.001, p.shape)
+    nb = _knn(p, 16)[1]
+    n0 = estimate_point_normals(p, nb) * rng.choice([-1.0, 1.0], (len(p), 1))
+    truth = np.sign(np.einsum("ij,ij->i", n0, true_n))
+    ev = truth * np.where(rng.random(len(p)) < 0.15, -1.0, 1.0) * (rng.random(len(p)) < 0.5)
+    out = orient_normals(p, n0, nb[:, :10], evidence=ev)
+    assert np.mean(np.einsum("ij,ij->i", out, true_n) > 0) > 0.99
+    assert np.array_equal(np.abs(out), np.abs(n0))
+    assert np.array_equal(orient_normals(p, n0, nb[:, :10], evidence=np.zeros(len(p))),
+                          orient_normals(p, n0, nb[:, :10]))
+    with pytest.raises(GeometryError, match="evidence"):
+        orient_normals(p, n0, nb[:, :10], evidence=np.zeros(5))
 
 
 def test_orient_normals_turns_each_part_outward():
