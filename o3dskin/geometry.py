@@ -39,7 +39,8 @@ from scipy.spatial import cKDTree
 __all__ = [
     "GeometryError", "GeometryFileNotFoundError", "Shape", "load_geometry", "as_shape", "clean",
     "units_hint", "farthest_point_sample", "vertex_normals", "face_normals", "vertex_areas", "midpoint_subdivision",
-    "mesh_components", "point_cloud_components", "estimate_point_normals", "orient_normals", "outside_evidence", "median_spacing",
+    "mesh_components", "point_cloud_components", "estimate_point_normals", "orient_normals",
+    "outside_evidence", "median_spacing",
     "SUPPORTED_EXTENSIONS",
 ]
 
@@ -1231,7 +1232,7 @@ _EVIDENCE_ENOUGH = 0.2  # share of points with outside evidence from which the e
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
                          report: dict, neighbours: np.ndarray, orient_max: int = 12_000,
-                         dense_max: int = _DENSE_NORMALS) -> np.ndarray:
+                         dense_max: int = _DENSE_NORMALS, orientation: str = "outside") -> np.ndarray:
     n = len(points)
     use_given = False
     if given is not None and estimate is not True:
@@ -1249,7 +1250,8 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
             # spacing of a 60k-point body; each centroid averages the noise of the voxel's points) and every point
             # takes its nearest centroid's
             R = _voxel_centroids(points, dense_max // 2)
-            nr = _point_cloud_normals(R, None, True, report, _knn(R, _NORMAL_K)[1], orient_max, dense_max)
+            nr = _point_cloud_normals(R, None, True, report, _knn(R, _NORMAL_K)[1], orient_max, dense_max,
+                                      orientation)
             report["normals"] = (f"estimated on the centroids of {len(R)} voxels (PCA of {_NORMAL_K + 1} "
                                  f"nearest), each point its nearest centroid's")
             return nr[_query_coherent(cKDTree(R), points, 1)[1]]
@@ -1262,13 +1264,15 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
         # part it reaches; the tree (and a vote of extreme points) only where it says nothing
         normals = estimate_point_normals(points, neighbours)
         if n <= orient_max:
-            ev = outside_evidence(points, normals, voxel=_evidence_voxel(points, neighbours))
+            ev = outside_evidence(points, normals, voxel=_evidence_voxel(points, neighbours)) \
+                if orientation == "outside" else np.zeros(n)
             normals = orient_normals(points, normals, neighbours[:, :_ORIENT_K], evidence=ev)
         else:
             sub = _voxel_representatives(points, orient_max)
             Q = points[sub]
             tq = cKDTree(Q)
-            ev = outside_evidence(Q, normals[sub], points, voxel=_evidence_voxel(points, neighbours))
+            ev = outside_evidence(Q, normals[sub], points, voxel=_evidence_voxel(points, neighbours)) \
+                if orientation == "outside" else np.zeros(len(Q))
             sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1], evidence=ev)
             nb = _query_coherent(tq, points, 4)[1]
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
@@ -1315,7 +1319,7 @@ def _outside_parts(W: np.ndarray, F: np.ndarray, lab: np.ndarray, big: np.ndarra
 def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol: float | None = None,
           scale: float | None = None, check_units: bool = True, island_ratio: float = 0.3,
           attach_ratio: float = 0.03, min_part: float = 0.01, nonfinite: str = "raise",
-          estimate_normals: bool | None = None) -> Shape:
+          estimate_normals: bool | None = None, orientation: str = "outside") -> Shape:
     """Validate and repair geometry; returns a new :class:`Shape` (see the module docstring).
 
     Parameters
@@ -1337,6 +1341,9 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         centimetres").
     nonfinite : ``'raise'`` (default) or ``'drop'`` points with NaN / inf coordinates.
     estimate_normals : None = estimate point-cloud normals only when missing or invalid; True = always.
+    orientation : how estimated point-cloud normals are turned outward: ``'outside'`` (default) where the cloud
+        itself says which way is out (:func:`outside_evidence`), a spanning tree of the tangent planes where it
+        says nothing; ``'tree'`` the tree and a vote of the extreme points alone (:func:`orient_normals`).
         Mesh normals always come from the (re-oriented) faces.
     """
     s = as_shape(shape)
@@ -1345,6 +1352,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         raise ValueError(f"clean: keep must be 'largest' or 'all', got {keep!r}")
     if nonfinite not in ("raise", "drop"):
         raise ValueError(f"clean: nonfinite must be 'raise' or 'drop', got {nonfinite!r}")
+    if orientation not in ("outside", "tree"):
+        raise ValueError(f"clean: orientation must be 'outside' or 'tree', got {orientation!r}")
     report: dict = {k: v for k, v in s.report.items() if k == "source"}
     pts = s.points
     faces = s.faces
@@ -1540,7 +1549,7 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         nbr = new_of_slot[knn[1][kv]]
         nbr = np.where(nbr >= 0, nbr, np.arange(len(kv))[:, None])
         # 16 nearest points for the tangent planes
-        N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr[:, :_NORMAL_K])
+        N = _point_cloud_normals(Pk, given, estimate_normals, report, nbr[:, :_NORMAL_K], orientation=orientation)
     colors = s.colors[Worig[kv]] if s.colors is not None else None
 
     # -- compose with the incoming shape's own bookkeeping ---------------------------------------------

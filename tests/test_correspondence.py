@@ -438,7 +438,7 @@ def test_a_second_opinion_must_explain_the_target_better_by_a_margin(tpl, monkey
 
     monkeypatch.setattr(corr_mod, "_OPINION_MARGIN", 1.0)
     c = Generator(7).case(11, kind="cloud", style="walk")
-    sh = clean(as_shape(c.points))
+    sh = clean(as_shape(c.points), orientation="tree")  # (the normals of the tree alone: its first map is wrong)
     cor = correspond(tpl, sh, seed=11)
     assert cor.info["judged_confidence"] == pytest.approx(cor.info["second_opinion"][0], abs=1e-4)
     assert _err(cor, c.template_points[sh.index_map]).mean() > 0.05  # (8.9 cm)
@@ -630,7 +630,7 @@ def test_hand_search_turns_a_misplaced_hand_back(tpl, monkeypatch):
     from o3dskin.rig import skeleton_joints
 
     c = Generator(0).case(4, kind="cloud", style="contact")
-    sh = clean(as_shape(c.points, None))
+    sh = clean(as_shape(c.points, None), orientation="tree")  # (with these normals its hands register turned)
     gt = c.template_points[sh.index_map]
     hands = np.flatnonzero(np.char.startswith(bone_parts(tpl.skeleton).astype(str), "hand"))
     out = {}
@@ -736,7 +736,7 @@ def test_arm_search_raises_an_arm_registered_hanging_down(tpl, monkeypatch):
     from o3dskin.posing import bone_parts
 
     c = Generator(0).case(0, kind="cloud", style="action", n_points=60000)
-    sh = clean(as_shape(c.points, None))
+    sh = clean(as_shape(c.points, None), orientation="tree")  # (with these normals the arm registers hanging)
     gt = c.template_points[sh.index_map]
     parts = bone_parts(tpl.skeleton)
     w = np.asarray(tpl.weights[:, np.isin(parts, ("arm_r", "hand_r"))].sum(1)).ravel()
@@ -766,7 +766,7 @@ def test_a_poorly_explained_map_is_relabelled_from_the_axes(tpl, monkeypatch):
 
     c = Generator(0).case(2, kind="cloud", style="raised", n_points=1_000_000)
     idx = np.sort(np.random.default_rng(1).choice(len(c.points), 60000, replace=False))
-    sh = clean(as_shape(c.points[idx]))
+    sh = clean(as_shape(c.points[idx]), orientation="tree")  # (with these normals no labelling explains it)
     gt = c.template_points[idx][sh.index_map]
     cor = correspond(tpl, sh, seed=0)
     assert 0.35 < cor.info["relabelled"][0] < 0.6

@@ -623,6 +623,26 @@ def test_orient_normals_by_evidence_outweighs_wrong_votes():
         orient_normals(p, n0, nb[:, :10], evidence=np.zeros(5))
 
 
+def test_clean_orients_cloud_normals_by_the_outside_not_a_wrong_vote(monkeypatch):
+    """The tree's orientation is turned outward by a vote of the extreme points, which can be wrong (a clothed
+    character's cloud: the vote said outward, 83% of the normals pointed in). With a vote made to lie, the tree
+    alone turns every normal inward; the default orientation reads the cloud's outside and stays outward."""
+    import o3dskin.geometry as geometry_mod
+
+    rng = np.random.default_rng(9)
+    p, true_n = _shell(20000, np.array([0.3, 0.5, 0.15]), 3)
+    p = p + rng.normal(0.0, 0.001, p.shape)
+    real = geometry_mod._outward_vote
+    monkeypatch.setattr(geometry_mod, "_outward_vote", lambda P, N: -real(P, N))  # (says in for out)
+    for orientation, low, high in (("tree", 0.0, 0.05), ("outside", 0.97, 1.0)):
+        s = clean(p, orientation=orientation)
+        agree = np.mean(np.einsum("ij,ij->i", s.normals, true_n[s.index_map]) > 0)
+        assert low <= agree <= high, (orientation, agree)
+    assert clean(p).report["outside_evidence"] > 0.3
+    with pytest.raises(ValueError, match="orientation"):
+        clean(p, orientation="vote")
+
+
 def test_orient_normals_turns_each_part_outward():
     """Two separate spheres (no graph edge between them): each turned outward on its own."""
     from o3dskin.geometry import _knn, estimate_point_normals, orient_normals
