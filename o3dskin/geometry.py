@@ -1140,7 +1140,7 @@ def _evidence_voxel(points: np.ndarray, neighbours: np.ndarray) -> float:
 def _outside_of(free: np.ndarray, max_sweeps: int = 60) -> np.ndarray:
     """The free voxels of a 3D grid connected to its border (a flood fill): each sweep along an axis spreads
     the outside through whole runs of free voxels (a run touching the outside is outside), the axes in turn until
-    nothing changes (a body's outside: 10-30 sweeps of a few milliseconds)."""
+    nothing changes."""
     shape = free.shape
     # each axis's lines as rows (copies made once), the runs of free voxels numbered along them
     lines = [np.ascontiguousarray(np.moveaxis(free, ax, -1)).reshape(-1, shape[ax]) for ax in range(3)]
@@ -1152,6 +1152,13 @@ def _outside_of(free: np.ndarray, max_sweeps: int = 60) -> np.ndarray:
         for end in (0, -1):
             idx[ax] = end
             out[tuple(idx)] = free[tuple(idx)]
+    if free.size > 20_000 and min(shape) >= 4:
+        # seeded by the outside of the grid at half the resolution (a coarse voxel free where its 8 are): a part
+        # of the outside, so the sweeps reach the same voxels, in a few sweeps instead of 20-30
+        even = [d - d % 2 for d in shape]
+        coarse = free[:even[0], :even[1], :even[2]].reshape(even[0] // 2, 2, even[1] // 2, 2, even[2] // 2, 2)
+        seed = _outside_of(coarse.all(axis=(1, 3, 5)), max_sweeps)
+        out[:even[0], :even[1], :even[2]] |= np.repeat(np.repeat(np.repeat(seed, 2, 0), 2, 1), 2, 2)
     count, stale = int(np.count_nonzero(out)), 0
     for sweep in range(max_sweeps):
         ax = sweep % 3
