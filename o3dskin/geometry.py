@@ -961,13 +961,13 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     parts under ``max(100, 1%)`` of the points follow their nearest point of the larger parts.
 
     ``evidence`` (n,): per point +1 where its normal (as given) is known to point outward, -1 inward, 0 unknown
-    (:func:`outside_evidence`). Each part with evidence is then oriented by it instead: the signs s minimising
-    sum over edges w_ij (s_i - sigma_ij s_j)^2 + sum over evidenced points (s_i - e_i)^2 (sigma_ij the sign of
-    n_i . n_j, w_ij = exp(-(cost / 0.3)^2) of the edge cost above: a signed graph Laplacian, solved by conjugate
-    gradients), the tree's own signs weighing _TREE_PRIOR per point where there is no evidence (there they
-    decide): no single tree edge across a gap flips a whole region — the tree's failure on real characters'
-    clouds (a clothed body's normals 83% inward: 26% with evidence; a jointed mannequin's 35%: 23%). Without
-    any evidence: the tree and its vote."""
+    (:func:`outside_evidence`). Where more than _TREE_CONFIRMED of it contradicts the tree, the signs come from
+    it instead: the signs s minimising sum over edges w_ij (s_i - sigma_ij s_j)^2 + sum over points
+    c_i (s_i - e_i)^2 (sigma_ij the sign of n_i . n_j, w_ij = exp(-(cost / 0.3)^2) of the edge cost above; e_i
+    the evidence at c_i = 1, elsewhere the tree's sign at c_i = _TREE_PRIOR: a signed graph Laplacian, solved by
+    conjugate gradients), so that no single tree edge across a gap flips a whole region — the tree's failure on
+    real characters' clouds (a clothed body's normals 83% inward: 26% with evidence; a jointed mannequin's 35%:
+    23%). Evidence that confirms the tree (the generated scans), or none: the tree and its vote."""
     from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
 
     P = np.asarray(points, np.float64)
@@ -999,8 +999,11 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
         ev = np.sign(ev)
         if not np.any(ev):
             return orient_normals(P, N, nb, off_plane=off_plane)
+        tree_n = orient_normals(P, N, nb, off_plane=off_plane)
+        tree = np.sign(np.einsum("ij,ij->i", tree_n, N))
+        if np.mean(tree[ev != 0] != ev[ev != 0]) < _TREE_CONFIRMED:
+            return tree_n  # (the evidence confirms the tree: the generated scans)
         # the tree's answer is a weak prior everywhere (where the evidence is sparse it decides)
-        tree = np.sign(np.einsum("ij,ij->i", orient_normals(P, N, nb, off_plane=off_plane), N))
         weight = np.where(ev != 0, 1.0, _TREE_PRIOR)
         sg = _evidence_signs(i, j, w, np.sign(np.einsum("ij,ij->i", ni, nj)), np.where(ev != 0, ev, tree), weight)
         return N * sg[:, None]
@@ -1048,6 +1051,7 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
 
 _EVIDENCE_SCALE = 0.3  # edge cost (tangent planes apart + off-plane) at which an edge's weight falls to 1/e
 _TREE_PRIOR = 0.005  # weight of the tree's own sign per point (evidence: 1 per point)
+_TREE_CONFIRMED = 0.01  # share of the evidence against the tree below which the tree stands as it is
 
 
 def _evidence_signs(i: np.ndarray, j: np.ndarray, cost: np.ndarray, sigma: np.ndarray, e: np.ndarray,
