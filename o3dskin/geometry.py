@@ -1098,9 +1098,7 @@ def outside_evidence(points: np.ndarray, normals: np.ndarray, cloud: np.ndarray 
         raise GeometryError(f"outside_evidence: expected (n, 3) points and normals and a cloud of >= 9 points, got "
                             f"{Q.shape}, {Nq.shape}, {X.shape}")
     if voxel is None:
-        probe = X if len(X) <= 20_000 else X[np.random.default_rng(0).choice(len(X), 20_000, replace=False)]
-        d8 = cKDTree(X).query(probe, k=9, workers=-1)[0][:, -1]
-        voxel = _PROBE_VOXEL * float(np.median(d8))
+        voxel = _evidence_voxel(X)
     ext = X.max(0) - X.min(0)
     # (at most ~_PROBE_GRID voxels in the box: a finer grid costs more than it tells)
     h = max(float(voxel), float(np.prod(ext + 1e-12) / _PROBE_GRID) ** (1.0 / 3.0))
@@ -1133,11 +1131,15 @@ def outside_evidence(points: np.ndarray, normals: np.ndarray, cloud: np.ndarray 
     return np.where((fwd == 1) & (back == -1), 1.0, np.where((back == 1) & (fwd == -1), -1.0, 0.0))
 
 
-def _evidence_voxel(points: np.ndarray, neighbours: np.ndarray) -> float:
-    """:func:`outside_evidence`'s voxel from a cloud's sorted nearest neighbours ((n, k >= 8), self excluded)."""
+def _evidence_voxel(points: np.ndarray, neighbours: np.ndarray | None = None) -> float:
+    """:func:`outside_evidence`'s default voxel: _PROBE_VOXEL x the median distance to the 8th nearest point (of
+    20k points at most), from the cloud's sorted nearest ``neighbours`` ((n, k >= 8), self excluded) if known."""
     rows = np.arange(len(points)) if len(points) <= 20_000 else \
         np.random.default_rng(0).choice(len(points), 20_000, replace=False)
-    d8 = np.linalg.norm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows], axis=1)
+    if neighbours is None:
+        d8 = cKDTree(points).query(points[rows], k=9, workers=-1)[0][:, -1]
+    else:
+        d8 = np.linalg.norm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows], axis=1)
     return _PROBE_VOXEL * float(np.median(d8))
 
 
@@ -1238,7 +1240,7 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
 _ORIENT_K = 10  # neighbours per point in the orientation graph
 _NORMAL_K = 16  # neighbours (besides the point) of a tangent plane's PCA
 _DENSE_NORMALS = 120_000  # clouds with more points get their normals from voxel centroids
-_EVIDENCE_ENOUGH = 0.2  # share of points with outside evidence from which the extreme points' vote is not asked
+_EVIDENCE_ENOUGH = 0.02  # share of points with outside evidence from which the extreme points' vote is not asked
 
 
 def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate: bool | None,
