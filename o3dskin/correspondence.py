@@ -539,6 +539,10 @@ _OPINION_MARGIN = 0.005
 # dense benchmark targets was judged >= 0.70; a raised-arms scan whose left hand is lost in a hole and whose right
 # hand rests on the head, 0.55 at 57 cm off, is 8 cm off relabelled)
 _RELABEL_BELOW = 0.6
+# ... and the relabelled map replaces the choice only where it explains the target better by this much: a labelling
+# from the axes alone is a drastic change (the relabellings that fix a map gain 0.1-0.3; a mannequin's cloud whose
+# map was right took one with its left arm 82 cm off on 0.5903 against 0.5826)
+_RELABEL_MARGIN = 0.02
 _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ...
 _LOOK_POINTS = 4000  # ... judged on this many target points
 _PROBE_POINTS = 200_000  # targets with more points: their looks' points drawn from this many ...
@@ -1801,7 +1805,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         scores = [float(f["conf"].mean()) for f in (fin, fx, fy)]
         info["relabelled"] = [round(v, 4) for v in scores]
         j = int(np.argmax(scores))
-        if j > 0:
+        if j > 0 and scores[j] > scores[0] + _RELABEL_MARGIN:
             c, fin = (x, fx) if j == 1 else (y, fy)
     info["judged_confidence"] = float(fin["conf"].mean())  # what the choices compared (before step 6)
     info["t_choice"] = time.perf_counter() - t0

@@ -565,10 +565,18 @@ def test_mislabelled_tips_relabelled_from_the_axes(tpl, monkeypatch):
     assert cor.info["relabelled"][0] < 0.35 and cor.info["judged_confidence"] == pytest.approx(max(cor.info["relabelled"]), abs=1e-4)
     assert cor.reliable
     gt = c.template_points[sh.index_map]
+    below = corr_mod._RELABEL_BELOW
     monkeypatch.setattr(corr_mod, "_RELABEL_BELOW", 0.0)
     without = correspond(tpl, sh, seed=5)
     assert "relabelled" not in without.info and not without.reliable
     assert _err(cor, gt).mean() < 0.5 * _err(without, gt).mean()
+    # a relabelled map must explain the target better by _RELABEL_MARGIN (here it gains > 0.25): beyond any gain,
+    # the first map stays
+    monkeypatch.setattr(corr_mod, "_RELABEL_BELOW", below)
+    monkeypatch.setattr(corr_mod, "_RELABEL_MARGIN", 1.0)
+    kept = correspond(tpl, sh, seed=5)
+    assert kept.info["judged_confidence"] == pytest.approx(kept.info["relabelled"][0], abs=1e-4)
+    assert np.array_equal(kept.template_points, without.template_points)
 
 
 def test_hand_proposals_find_a_turned_hand(tpl):
