@@ -11,6 +11,7 @@ import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
 from scipy.spatial import cKDTree
 
+from .geometry import _cross
 from .skeleton import Skeleton, axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
 
 
@@ -197,13 +198,6 @@ def _two_threads():
 
         _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="o3dskin-fit")
     return _POOL
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the last axis (broadcasting), without np.cross's per-call overhead."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def _bone_groups(S: np.ndarray, parents: np.ndarray, dense_share: float = 0.3):

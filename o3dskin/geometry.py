@@ -705,7 +705,7 @@ def smallest_eigenvectors(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.nda
     r0 = np.stack([a - lam, d, e], 1)
     r1 = np.stack([d, b - lam, f], 1)
     r2 = np.stack([e, f, c - lam], 1)
-    crosses = np.stack([_cross3(r0, r1), _cross3(r0, r2), _cross3(r1, r2)])  # (3, n, 3)
+    crosses = np.stack([_cross(r0, r1), _cross(r0, r2), _cross(r1, r2)])  # (3, n, 3)
     sq = np.einsum("knj,knj->kn", crosses, crosses)
     best = np.argmax(sq, axis=0)
     cols = np.arange(len(a))
@@ -715,10 +715,11 @@ def smallest_eigenvectors(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.nda
     return v / np.sqrt(ln)[:, None]
 
 
-def _cross3(u: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of two (n, 3) arrays (np.cross's per-call overhead left out)."""
-    return np.stack([u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1], u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2],
-                     u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]], 1)
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (broadcasting), without np.cross's per-call overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def units_hint(shape: Any) -> float:
@@ -968,8 +969,6 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     conjugate gradients), so that no single tree edge across a gap flips a whole region — the tree's failure on
     real characters' clouds (a clothed body's normals 83% inward: 26% with evidence; a jointed mannequin's 35%:
     23%). Evidence that confirms the tree (the generated scans), or none: the tree and its vote."""
-    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
-
     P = np.asarray(points, np.float64)
     N = np.asarray(normals, np.float64)
     nb = np.asarray(neighbours)
@@ -997,16 +996,23 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
         if ev.shape != (n,):
             raise GeometryError(f"orient_normals: evidence must have one value per point ({n}), got {ev.shape}")
         ev = np.sign(ev)
-        if not np.any(ev):
-            return orient_normals(P, N, nb, off_plane=off_plane)
-        tree_n = orient_normals(P, N, nb, off_plane=off_plane)
-        tree = np.sign(np.einsum("ij,ij->i", tree_n, N))
-        if np.mean(tree[ev != 0] != ev[ev != 0]) < _TREE_CONFIRMED:
-            return tree_n  # (the evidence confirms the tree: the generated scans)
-        # the tree's answer is a weak prior everywhere (where the evidence is sparse it decides)
-        weight = np.where(ev != 0, 1.0, _TREE_PRIOR)
-        sg = _evidence_signs(i, j, w, np.sign(np.einsum("ij,ij->i", ni, nj)), np.where(ev != 0, ev, tree), weight)
-        return N * sg[:, None]
+    tree_n = _tree_orientation(P, N, i, j, w)
+    if evidence is None or not np.any(ev):
+        return tree_n
+    tree = np.sign(np.einsum("ij,ij->i", tree_n, N))
+    if np.mean(tree[ev != 0] != ev[ev != 0]) < _TREE_CONFIRMED:
+        return tree_n  # (the evidence confirms the tree: the generated scans)
+    # the tree's answer is a weak prior everywhere (where the evidence is sparse it decides)
+    weight = np.where(ev != 0, 1.0, _TREE_PRIOR)
+    sg = _evidence_signs(i, j, w, np.sign(np.einsum("ij,ij->i", ni, nj)), np.where(ev != 0, ev, tree), weight)
+    return N * sg[:, None]
+
+
+def _tree_orientation(P: np.ndarray, N: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """:func:`orient_normals`' spanning tree over the edges (i, j) of cost ``w``, and each part's vote."""
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
+
+    n = len(P)
     # (the graph is read as undirected: an edge listed both ways counts once)
     T = minimum_spanning_tree(sp.csr_matrix((w + 1e-9, (i, j)), shape=(n, n)))
     ncomp, lab = connected_components(T, directed=False)
@@ -1089,8 +1095,8 @@ def outside_evidence(points: np.ndarray, normals: np.ndarray, cloud: np.ndarray 
     voxels along its normal both ways: outside on one side and enclosed on the other. Where holes let the
     outside in (a scan's), the inward probe meets the surface again (a thin part, a limb) or lands in another
     part's voxels (an arm against the torso), nothing is told: on generated scans with holes 2-34% of the points
-    get evidence, on real characters' closed clouds 11-28%, on a closed shell 73%; with true normals none of it
-    was wrong."""
+    get evidence, on real characters' closed clouds 11-28%, on a closed shell 73%; with true normals at most
+    0.01% of it was wrong."""
     Q = np.asarray(points, np.float64)
     Nq = np.asarray(normals, np.float64)
     X = Q if cloud is None else np.asarray(cloud, np.float64)
@@ -1132,14 +1138,14 @@ def outside_evidence(points: np.ndarray, normals: np.ndarray, cloud: np.ndarray 
 
 
 def _evidence_voxel(points: np.ndarray, neighbours: np.ndarray | None = None) -> float:
-    """:func:`outside_evidence`'s default voxel: _PROBE_VOXEL x the median distance to the 8th nearest point (of
-    20k points at most), from the cloud's sorted nearest ``neighbours`` ((n, k >= 8), self excluded) if known."""
+    """:func:`outside_evidence`'s default voxel: _PROBE_VOXEL x the median distance to the 8th nearest point
+    (:func:`median_spacing`), or from the cloud's sorted nearest ``neighbours`` ((n, k >= 8), self excluded) on 20k
+    of its points."""
+    if neighbours is None:
+        return _PROBE_VOXEL * median_spacing(points, k=8)
     rows = np.arange(len(points)) if len(points) <= 20_000 else \
         np.random.default_rng(0).choice(len(points), 20_000, replace=False)
-    if neighbours is None:
-        d8 = cKDTree(points).query(points[rows], k=9, workers=-1)[0][:, -1]
-    else:
-        d8 = np.linalg.norm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows], axis=1)
+    d8 = np.linalg.norm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows], axis=1)
     return _PROBE_VOXEL * float(np.median(d8))
 
 
