@@ -547,6 +547,10 @@ _HAND_LOOKS = 2  # labellings looked at again with the hand they dropped kept ..
 _LOOK_POINTS = 4000  # ... judged on this many target points
 _PROBE_POINTS = 200_000  # targets with more points: their looks' points drawn from this many ...
 _COMPARE_POINTS = 20_000  # ... and the candidates' confidences compared on this many (the choice's on all)
+# the registrations' normal equations in single precision (:class:`~o3dskin.fitting.LBSRegistration`): every step
+# here is damped, and moves the template the same to ~1e-3 of its size (0.06 mm at most, a 60k cloud's steps
+# compared one by one); maps the same to ~0.04 cm on the benchmark's 36 targets; the steps ~1.2x faster
+_SINGLE_PRECISION = True
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -1374,7 +1378,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
                           joint_regressor=joint_regressor(template),
-                          morph_basis=None if sm is None else sm.vertices, morph_joints=None if sm is None else sm.joints)
+                          morph_basis=None if sm is None else sm.vertices, morph_joints=None if sm is None else sm.joints,
+                          single_precision=_SINGLE_PRECISION)
 
     def fit(r, ids, tgt):
         """Similarity, then LBS pose + scale on fixed pairs (registration ``r``, a private copy); returns

@@ -236,7 +236,8 @@ class LBSRegistration:
                  target: np.ndarray, target_normals: np.ndarray, shape_basis: np.ndarray | None = None,
                  shape_evals: np.ndarray | None = None, max_points: int = 6000, seed: int = 0,
                  virtual: sp.spmatrix | None = None, joint_regressor: sp.spmatrix | None = None,
-                 morph_basis: np.ndarray | None = None, morph_joints: np.ndarray | None = None):
+                 morph_basis: np.ndarray | None = None, morph_joints: np.ndarray | None = None,
+                 single_precision: bool = False):
         self.V = np.asarray(vertices, float)
         self.F = np.asarray(faces, np.int64)
         self.W = sp.csr_matrix(weights)
@@ -297,6 +298,11 @@ class LBSRegistration:
         # global scale about the origin, applied after posing: bodies differ in size far beyond what a
         # low-frequency shape displacement should absorb (posed point = scale * LBS(rest; pose, trans))
         self.scale = 1.0
+        # ``single_precision``: the normal equations (and the rest shape's displacement products) in single
+        # precision, the solve in double: their products 1.3-1.8x faster. A regularised registration's steps are
+        # then the same to ~1e-3 of their size; a nearly singular one (no damping) converges less far
+        self.single = bool(single_precision)
+        self._singles: dict = {}  # single-precision copies of template arrays (:meth:`_single`)
 
     def _sample(self, max_points: int, seed: int) -> None:
         """The target points (and template vertices) the closest-point pairs are drawn from."""
@@ -354,6 +360,7 @@ class LBSRegistration:
         other._corners = tuple(np.ascontiguousarray(other.F[:, i]) for i in range(3))
         other.Phi = other.c = other.JPhi = other.Bm = other.b = other.BmJ = other._BmJ_cb = None
         other._rest_key = None
+        other._singles = {}
         other.tsel = local[np.asarray(tsel, np.int64)]
         return other
 
@@ -389,9 +396,11 @@ class LBSRegistration:
         if (key is not None and key[0] is self.Phi and (self.c is None or np.array_equal(key[1], self.c))
                 and (self.b is None or np.array_equal(key[2], self.b))):
             return key[3]
-        X = self.V if self.c is None else self.V + self.Phi @ self.c
+        # (the displacements' products in single precision where the normal equations are: a few mm, to ~1e-9 m)
+        Phi, Bm = (self._single("Phi"), self._single("Bm")) if self.single else (self.Phi, self.Bm)  # (None: none)
+        X = self.V if self.c is None else self.V + Phi @ self.c.astype(Phi.dtype)
         if self.b is not None and np.any(self.b):
-            X = X + (self.Bm.reshape(-1, self.Bm.shape[-1]) @ self.b).reshape(-1, 3)  # (one product, not n)
+            X = X + (Bm.reshape(-1, Bm.shape[-1]) @ self.b.astype(Bm.dtype)).reshape(-1, 3)  # (one product, not n)
         self._rest_key = (self.Phi, None if self.c is None else self.c.copy(),
                           None if self.b is None else self.b.copy(), X)
         return X
@@ -586,7 +595,11 @@ class LBSRegistration:
         m = len(vi)
         B = self.skel.n_bones
         s = self.scale
-        Sw = np.take(self._Sd, vi, axis=0) * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
+        lo = self._single if self.single else (lambda name: getattr(self, name))
+        if self.single:
+            Pv, nn, sw, r = (np.asarray(x, np.float32) for x in (Pv, nn, sw, r))
+            heads = heads.astype(np.float32)
+        Sw = np.take(lo("_Sd"), vi, axis=0) * sw[:, None]  # (m, B) subtree weights, times the pair's sqrt weight
         cxn = _cross(Pv, nn)
         # (few pairs — a fit to fixed pairs —: the plain product, the blocks' bookkeeping would cost more)
         dense_bones, groups, overlaps = self._groups if m >= _BLOCK_PAIRS else self._no_groups
@@ -597,7 +610,7 @@ class LBSRegistration:
             matrix of h_b): one matrix product for all."""
             h = heads[bones]
             nb = len(bones)
-            K = np.zeros((3, nb, 3))
+            K = np.zeros((3, nb, 3), nn.dtype)
             K[0, :, 1], K[0, :, 2] = h[:, 2], -h[:, 1]
             K[1, :, 0], K[1, :, 2] = -h[:, 2], h[:, 0]
             K[2, :, 0], K[2, :, 1] = h[:, 1], -h[:, 0]
@@ -611,14 +624,15 @@ class LBSRegistration:
         limbs = [(rows, bones) for bones, mask in groups if len(rows := np.flatnonzero(mask[vi]))]
         cols = [jrot(None, dense_bones), (s * sw)[:, None] * nn]
         if use_free or use_morph:
-            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", np.take(M, li, axis=0)[:, :, :3], nn)  # s R^T n
+            Mr = np.take(M, li, axis=0)[:, :, :3]
+            a = (s * sw)[:, None] * np.einsum("mij,mi->mj", Mr.astype(np.float32) if self.single else Mr, nn)  # s R^T n
             with_joints = use_morph or self.JPhi is not None
             if with_joints:
                 # the joints move too: translation of bone b is sum over its chain of (Rw_parent(a) - Rw_a) j_a;
                 # the sensitivity of each pair to the rest joints of the bones that move it (weighted), bones
                 # and pairs in blocks as the rotations'
                 Rp = np.concatenate([np.eye(3)[None], Rw[self.skel.parents[1:]]])
-                Ku = s * np.transpose(Rp - Rw, (1, 2, 0))  # (3, 3, B)
+                Ku = (s * np.transpose(Rp - Rw, (1, 2, 0))).astype(nn.dtype)  # (3, 3, B)
 
                 def joint_terms(rows, bones):
                     """(shape, morph) columns' joint terms of ``bones`` on pairs ``rows`` (None: all)."""
@@ -626,16 +640,16 @@ class LBSRegistration:
                     nb = len(bones)
                     U = (n_r @ Ku[:, :, bones].reshape(3, 3 * nb)).reshape(len(n_r), 3, nb)
                     U *= S_r[:, None, bones]
-                    jc = (U.reshape(-1, nb) @ self.JPhi[bones]).reshape(len(n_r), 3, -1) \
+                    jc = (U.reshape(-1, nb) @ lo("JPhi")[bones]).reshape(len(n_r), 3, -1) \
                         if use_free and self.JPhi is not None else None
-                    jm = U.reshape(len(n_r), -1) @ np.transpose(self.BmJ[bones], (1, 0, 2)).reshape(3 * nb, -1) \
+                    jm = U.reshape(len(n_r), -1) @ np.transpose(lo("BmJ")[bones], (1, 0, 2)).reshape(3 * nb, -1) \
                         if use_morph else None
                     return jc, jm
 
                 terms = [(None, joint_terms(None, dense_bones))] + [(rows, joint_terms(rows, bones))
                                                                     for rows, bones in limbs]
         if use_free:
-            Jc = a[:, :, None] * np.take(self.Phi, vi, axis=0)[:, None, :]  # (m, 3, k): the vertex's own displacement
+            Jc = a[:, :, None] * np.take(lo("Phi"), vi, axis=0)[:, None, :]  # (m, 3, k): the vertex's own displacement
             if self.JPhi is not None:  # ... and the joints'
                 for rows, (jc, _) in terms:
                     if rows is None:
@@ -644,7 +658,7 @@ class LBSRegistration:
                         Jc[rows] += jc
             cols.append(Jc.reshape(m, -1))  # order (axis, k)
         if use_morph:
-            Jm = np.einsum("ma,mak->mk", a, np.take(self.Bm, vi, axis=0))  # (m, M): the vertex's own displacement ...
+            Jm = np.einsum("ma,mak->mk", a, np.take(lo("Bm"), vi, axis=0))  # (m, M): the vertex's own displacement ...
             for rows, (_, jm) in terms:  # ... and the joints'
                 if rows is None:
                     Jm += jm
@@ -656,14 +670,14 @@ class LBSRegistration:
         Jd = np.hstack(cols)  # the dense columns, each row times its pair's sqrt weight
         rs = r * sw
         if not groups:
-            return Jd.T @ Jd, Jd.T @ rs
+            return (Jd.T @ Jd).astype(np.float64), (Jd.T @ rs).astype(np.float64)
         # assembled in the order (dense columns, each limb's rotations), put in the columns' order at the end
         blocks = [(rows, jrot(rows, bones), bones) for rows, bones in limbs]
         if len(blocks) < len(groups):  # a limb without pairs: the overlaps' numbers are of all limbs
             overlaps = [(i, j) for i in range(len(blocks)) for j in range(i)]
         ends = np.cumsum([Jd.shape[1]] + [Jg.shape[1] for _, Jg, _ in blocks])
-        A = np.empty((ends[-1], ends[-1]))
-        g = np.empty(ends[-1])
+        A = np.empty((ends[-1], ends[-1]), Jd.dtype)
+        g = np.empty(ends[-1], Jd.dtype)
         nd = Jd.shape[1]
         A[:nd, :nd] = Jd.T @ Jd
         g[:nd] = Jd.T @ rs
@@ -686,12 +700,24 @@ class LBSRegistration:
                                + [(3 * bones[:, None] + np.arange(3)).ravel() for _, _, bones in blocks])
         if len(place) < 3 * B + nd - 3 * len(dense_bones):  # a limb without pairs: its rotations get none
             A2 = np.zeros((3 * B + nd - 3 * len(dense_bones),) * 2)
-            g2 = np.zeros(len(A2))
+            g2 = np.zeros(len(A2))  # (float64 either way)
             A2[np.ix_(place, place)] = A
             g2[place] = g
             return A2, g2
         order = np.argsort(place)
-        return A[np.ix_(order, order)], g[order]
+        return A[np.ix_(order, order)].astype(np.float64), g[order].astype(np.float64)
+
+    def _single(self, name: str) -> np.ndarray:
+        """Template array ``name`` (``_Sd``, ``Phi``, ``JPhi``, ``Bm``, ``BmJ``) in single precision, made once per
+        array (copies share them; a :meth:`window`'s own arrays get their own)."""
+        src = getattr(self, name)
+        if src is None:
+            return None
+        got = self._singles.get(name)
+        if got is None or got[0] is not src:
+            got = (src, np.ascontiguousarray(src, np.float32))
+            self._singles[name] = got
+        return got[1]
 
     def _fixed_rows(self, ids):
         """(posed rows, each pair's row among them, their skinning weights) of fixed pairs' template points."""

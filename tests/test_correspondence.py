@@ -440,7 +440,12 @@ def test_a_second_opinion_must_explain_the_target_better_by_a_margin(tpl, monkey
     c = Generator(7).case(11, kind="cloud", style="walk")
     sh = clean(as_shape(c.points), orientation="tree")  # (the normals of the tree alone: its first map is wrong)
     cor = correspond(tpl, sh, seed=11)
-    assert cor.info["judged_confidence"] == pytest.approx(cor.info["second_opinion"][0], abs=1e-4)
+    # (the looks' record: the choice's and the alternatives' scores on the look sample, their labellings, then the
+    # choice's and the best alternative's mean confidence once refined: the choice's is the one judged)
+    so, so2 = cor.info["second_opinion"], cor.info["second_opinion_2"]
+    assert len(so) == len(so2) == 1 + 3 + 3 + 2
+    assert so2[-1] > so2[-2] + 0.1  # (a far better explained alternative, refused)
+    assert cor.info["judged_confidence"] == pytest.approx(so[-2], abs=1e-4) == so2[-2]
     assert _err(cor, c.template_points[sh.index_map]).mean() > 0.05  # (8.9 cm)
 
 

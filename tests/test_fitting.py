@@ -224,6 +224,53 @@ def test_two_thread_step_is_the_one_thread_step(monkeypatch):
         np.testing.assert_allclose(b2, b1, atol=1e-9)
 
 
+def test_single_precision_steps_are_the_double_ones_to_a_fraction_of_their_size():
+    """``single_precision=True`` (the correspondence's registrations): the normal equations' products in single
+    precision, the solve in double. Damped steps (pose, free-form shape, body-shape model, scale; closest-point
+    pairs, both block-sparse and plain) move the template as the double-precision ones do, to ~1e-4 of the move;
+    the normal equations themselves agree to single precision."""
+    from o3dskin.geometry import vertex_normals
+
+    tpl = load_template()
+    n = tpl.n_vertices
+    rng = np.random.default_rng(5)
+    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    sm = tpl.shape_model
+    P = tpl.vertices + rng.normal(scale=0.003, size=(n, 3))
+    kw = dict(shape_basis=Phi, shape_evals=np.ones(6), joint_regressor=joint_regressor(tpl), max_points=3000)
+    if sm is not None:
+        kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
+    regs = {single: LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, P, vertex_normals(P, tpl.faces),
+                                    single_precision=single, **kw) for single in (False, True)}
+    assert regs[True].single and not regs[False].single
+    Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.03, size=(tpl.skeleton.n_bones, 3))))
+    G = regs[False].posed(Rw, np.zeros(3))
+    for m in (300, 3000):  # (below and above _BLOCK_PAIRS)
+        vi = rng.integers(0, n, m)
+        nn = rng.normal(size=(m, 3))
+        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+        per_pair = (vi, vi, G[0][vi], nn, rng.random(m), rng.normal(scale=0.01, size=m))
+        flags = (True, sm is not None, True)
+        (A0, g0), (A1, g1) = (regs[s]._normal_equations(per_pair, G[1], Rw, G[2][:, :3, 3], *flags)
+                              for s in (False, True))
+        assert A1.dtype == g1.dtype == np.float64
+        np.testing.assert_allclose(A1, A0, rtol=0, atol=1e-5 * np.abs(A0).max())
+        np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-5 * np.abs(g0).max())
+    moved = {}
+    for single, reg in regs.items():
+        r = reg.copy()
+        R2, t2 = Rw, np.zeros(3)
+        for _ in range(3):
+            R2, t2, rms = r.step(R2, t2, 0.1, 0.0, lam_pose=1e-4, solve_shape=True, lam_shape=1e-3, solve_scale=True,
+                                 morph_prior=1e-6 if sm is not None else 0.0)
+        assert np.isfinite(rms)
+        moved[single] = r.posed(R2, t2)[0][:n]
+    before = regs[False].posed(Rw, np.zeros(3))[0][:n]
+    size = np.abs(moved[False] - before).max()
+    assert size > 0.01  # (the steps moved the template by centimetres)
+    assert np.abs(moved[True] - moved[False]).max() < 1e-4 * size
+
+
 def test_a_registration_rebuilt_from_its_state_poses_the_same():
     """state() / with_state(): what a forked process sends back instead of the registration itself."""
     tpl, reg, Rw, rng = _setup(True)
