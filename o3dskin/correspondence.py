@@ -551,6 +551,8 @@ _COMPARE_POINTS = 20_000  # ... and the candidates' confidences compared on this
 # here is damped, and moves the template the same to ~1e-3 of its size (0.06 mm at most, a 60k cloud's steps
 # compared one by one); maps the same to ~0.04 cm on the benchmark's 36 targets; the steps ~1.2x faster
 _SINGLE_PRECISION = True
+_EXPLAIN_REACH = 0.1  # (x the target's diagonal) how far a triangle can be from a point it explains (e^-25) ...
+_EXPLAIN_LOCAL = 0.6  # ... and the share of the triangles below which points get a search structure of their own
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -1615,12 +1617,24 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
         Q = P[idx]
         last = last_surface[0]
+        faces = None
         if last is not None and last[0] is posed:
             surface = last[1]
         else:
-            surface = ClosestOnMesh(posed, Fm)
-            last_surface[0] = (posed, surface)
+            # points around one limb (the hands' refits): only the triangles that can explain them — beyond
+            # _EXPLAIN_REACH x diag of every point, a triangle's explanation is below e^-25 — get a search structure
+            lo, hi = Q.min(0) - _EXPLAIN_REACH * diag, Q.max(0) + _EXPLAIN_REACH * diag
+            corners = posed[Fm]
+            near = np.flatnonzero(np.all((corners.max(1) >= lo) & (corners.min(1) <= hi), axis=1))
+            if len(near) < _EXPLAIN_LOCAL * len(Fm):
+                faces = near
+                surface = ClosestOnMesh(posed, Fm[near])
+            else:
+                surface = ClosestOnMesh(posed, Fm)
+                last_surface[0] = (posed, surface)
         q, tri, bary = surface(Q)
+        if faces is not None:
+            tri = faces[tri]
         d = np.linalg.norm(q - Q, axis=1)
         fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
         fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
