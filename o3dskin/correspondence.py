@@ -1379,9 +1379,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     sm = template.shape_model
     reg = LBSRegistration(V, template.faces, template.weights, skel, P, nrm, max_points=_REG_POINTS, seed=seed + 1,
                           shape_basis=td["Phi"][:, 1:K + 1], shape_evals=td["evals"][1:K + 1], virtual=td["rings"],
-                          joint_regressor=joint_regressor(template),
-                          morph_basis=None if sm is None else sm.vertices, morph_joints=None if sm is None else sm.joints,
-                          single_precision=_SINGLE_PRECISION)
+                          joint_regressor=joint_regressor(template), morph_basis=None if sm is None else sm.vertices,
+                          morph_joints=None if sm is None else sm.joints, single_precision=_SINGLE_PRECISION)
 
     def fit(r, ids, tgt):
         """Similarity, then LBS pose + scale on fixed pairs (registration ``r``, a private copy); returns

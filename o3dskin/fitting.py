@@ -398,7 +398,7 @@ class LBSRegistration:
         if (key is not None and key[0] is self.Phi and (self.c is None or np.array_equal(key[1], self.c))
                 and (self.b is None or np.array_equal(key[2], self.b))):
             return key[3]
-        # (the displacements' products in single precision where the normal equations are: a few mm, to ~1e-9 m)
+        # (the displacements' products in single precision where the normal equations are: centimetres, to ~1e-7 m)
         Phi, Bm = (self._single("Phi"), self._single("Bm")) if self.single else (self.Phi, self.Bm)  # (None: none)
         X = self.V if self.c is None else self.V + Phi @ self.c.astype(Phi.dtype)
         if self.b is not None and np.any(self.b):

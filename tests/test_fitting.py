@@ -183,26 +183,34 @@ def test_one_way_steps_leave_a_part_without_data_where_it_is():
     assert off[False] < 1e-6
 
 
+def _noisy_full_registration(seed: int, **extra):
+    """(template, its registration to a noisy copy of itself with every unknown — free-form shape, joints, body-shape
+    model, scale —, the target points, rng)."""
+    from o3dskin.geometry import vertex_normals
+
+    tpl = load_template()
+    n = tpl.n_vertices
+    rng = np.random.default_rng(seed)
+    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    sm = tpl.shape_model
+    P = tpl.vertices + rng.normal(scale=0.003, size=(n, 3))
+    kw = dict(shape_basis=Phi, shape_evals=np.ones(6), joint_regressor=joint_regressor(tpl), max_points=3000, **extra)
+    if sm is not None:
+        kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, P, vertex_normals(P, tpl.faces), **kw)
+    return tpl, reg, P, rng
+
+
 def test_two_thread_step_is_the_one_thread_step(monkeypatch):
     """``threads=2`` (a step with nothing beside it) splits the pairs' normal equations between two threads: the
     same step up to rounding, with the free-form shape, the body-shape model and the scale all solved."""
     import o3dskin.fitting as fitting_mod
-    from o3dskin.geometry import vertex_normals
-
     pool = fitting_mod._two_threads()
     splits = []
     monkeypatch.setattr(fitting_mod, "_two_threads", lambda: splits.append(1) or pool)
 
-    tpl = load_template()
-    n = tpl.n_vertices
-    rng = np.random.default_rng(3)
-    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
+    tpl, reg, P, rng = _noisy_full_registration(3)
     sm = tpl.shape_model
-    P = tpl.vertices + rng.normal(scale=0.003, size=(n, 3))
-    kw = dict(shape_basis=Phi, shape_evals=np.ones(6), joint_regressor=joint_regressor(tpl), max_points=3000)
-    if sm is not None:
-        kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
-    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, P, vertex_normals(P, tpl.faces), **kw)
     Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.02, size=(tpl.skeleton.n_bones, 3))))
     out = {}
     for threads in (1, 2):
@@ -229,19 +237,10 @@ def test_single_precision_steps_are_the_double_ones_to_a_fraction_of_their_size(
     precision, the solve in double. Damped steps (pose, free-form shape, body-shape model, scale; closest-point
     pairs, both block-sparse and plain) move the template as the double-precision ones do, to ~1e-4 of the move;
     the normal equations themselves agree to single precision."""
-    from o3dskin.geometry import vertex_normals
-
+    regs = {single: _noisy_full_registration(5, single_precision=single)[1] for single in (False, True)}
     tpl = load_template()
-    n = tpl.n_vertices
-    rng = np.random.default_rng(5)
-    Phi = np.linalg.qr(rng.normal(size=(n, 6)))[0] * np.sqrt(n) * 0.01
-    sm = tpl.shape_model
-    P = tpl.vertices + rng.normal(scale=0.003, size=(n, 3))
-    kw = dict(shape_basis=Phi, shape_evals=np.ones(6), joint_regressor=joint_regressor(tpl), max_points=3000)
-    if sm is not None:
-        kw.update(morph_basis=sm.vertices, morph_joints=sm.joints)
-    regs = {single: LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, P, vertex_normals(P, tpl.faces),
-                                    single_precision=single, **kw) for single in (False, True)}
+    n, sm = tpl.n_vertices, tpl.shape_model
+    rng = np.random.default_rng(6)
     assert regs[True].single and not regs[False].single
     Rw = world_from_relative(tpl.parents, axis_angle_to_matrix(rng.normal(scale=0.03, size=(tpl.skeleton.n_bones, 3))))
     G = regs[False].posed(Rw, np.zeros(3))
