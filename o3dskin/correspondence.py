@@ -115,6 +115,46 @@ class SheetGeodesics:
         return dijkstra(self.graph, directed=False, indices=int(src))
 
 
+class MeshGraphGeodesics:
+    """Geodesic distances between a sample of a large mesh's vertices, along the mesh: every vertex joins the
+    region of the sample vertex nearest it along the mesh's edges (one multi-source Dijkstra), and the sample points
+    of regions that meet (or meet a common region) are joined by their straight distance. The mesh's connectivity decides which regions
+    meet — limbs that touch stay apart, as on the mesh itself — and each source then costs a Dijkstra on the
+    sample's small graph. For meshes whose quadric decimation (Open3D) would take seconds: 1.4 s for a
+    54k-vertex body, 7 s for a 214k one."""
+
+    def __init__(self, points: np.ndarray, faces: np.ndarray, sample: np.ndarray):
+        from scipy.sparse.csgraph import dijkstra
+
+        n, m = len(points), len(sample)
+        e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+        key = np.unique(e[:, 0] * n + e[:, 1])  # (the edges once each: np.unique over rows is ~40x slower)
+        e = np.stack([key // n, key % n], axis=1)
+        w = np.maximum(np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1), 1e-12)
+        G = sp.csr_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n))
+        sample = np.asarray(sample, np.int64)
+        _, _, src = dijkstra(G, directed=False, indices=sample, return_predecessors=True, min_only=True)
+        pos = np.full(n, -1, np.int64)
+        pos[sample] = np.arange(m)
+        self.region = pos[src]  # (n,) the sample point each vertex is nearest along the mesh
+        ra, rb = self.region[e[:, 0]], self.region[e[:, 1]]
+        cross = ra != rb
+        meet = sp.csr_matrix((np.ones(int(cross.sum())), (ra[cross], rb[cross])), shape=(m, m))
+        meet = ((meet + meet.T) > 0).astype(np.float64)
+        # the regions that meet and those one region apart, joined by the straight distance of their sample points
+        # (paths along a regular grid's edges, or between its regions alone, run up to 41% long on its diagonals)
+        near = sp.triu(meet + meet @ meet, k=1).tocoo()
+        lo, hi = near.row, near.col
+        chord = np.maximum(np.linalg.norm(points[sample[lo]] - points[sample[hi]], axis=1), 1e-12)
+        self.graph = sp.csr_matrix((chord, (lo, hi)), shape=(m, m))
+
+    def __call__(self, src: int) -> np.ndarray:
+        """Distances from sample point ``src`` (an index into the sample) to every sample point."""
+        from scipy.sparse.csgraph import dijkstra
+
+        return dijkstra(self.graph, directed=False, indices=int(src))
+
+
 def geodesic_tips(geo, n_points: int, n_tips: int = 5, seed: int = 0):
     """Extremities by geodesic farthest-point sampling (``geo``: a :class:`HeatGeodesics` or
     :class:`SheetGeodesics`); returns (indices, (n_tips, n) distance fields)."""
@@ -553,6 +593,9 @@ _COMPARE_POINTS = 20_000  # ... and the candidates' confidences compared on this
 _SINGLE_PRECISION = True
 _EXPLAIN_REACH = 0.1  # (x the target's diagonal) how far a triangle can be from a point it explains (e^-25) ...
 _EXPLAIN_LOCAL = 0.6  # ... and the share of the triangles below which points get a search structure of their own
+# meshes with more vertices than this get their geodesics on a sample graph built along them
+# (:class:`MeshGraphGeodesics`), smaller ones on a quadric decimation (~0.4 s at 19k vertices, 1.4 s at 54k)
+_GRAPH_GEODESICS_FROM = 24_000
 _WORKERS = max(1, min(2, os.cpu_count() or 1))  # threads for the independent hypotheses
 SHAPE_K = 40  # low-frequency rest-shape displacement of the registration (template eigenfunctions)
 
@@ -968,6 +1011,12 @@ def _geodesic_domain(shape, max_points: int, seed: int):
     elif shape.is_mesh:
         if shape.n_points <= max_points:
             return P, shape.faces, vertex_areas(P, shape.faces), HeatGeodesics(P, shape.faces)
+        if shape.n_points > _GRAPH_GEODESICS_FROM:
+            # a large mesh (a scan's): an even sample of its vertices, the distances between them along the mesh,
+            # each sample point's area that of the vertices of its region
+            idx = _voxel_representatives(P, max_points)
+            geo = MeshGraphGeodesics(P, shape.faces, idx)
+            return P[idx], None, np.bincount(geo.region, weights=vertex_areas(P, shape.faces), minlength=len(idx)), geo
         import open3d as o3d
 
         from .basis import _compact_mesh

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from o3dskin.correspondence import SheetGeodesics, correspond, orientation_score
+from o3dskin.correspondence import MeshGraphGeodesics, SheetGeodesics, correspond, orientation_score
 from o3dskin.geometry import as_shape, clean, vertex_normals
 from o3dskin.lbs import lbs
 from o3dskin.posing import PoseSampler
@@ -142,6 +142,68 @@ def test_sheet_geodesics_cut_touching_sheets():
     eu = np.linalg.norm(P[geo.keep] - P[geo.keep][0], axis=1)
     far = eu > 0.1
     assert np.all(np.isfinite(d)) and np.all(d[far] / eu[far] < 1.1) and np.all(d >= eu - 1e-12)
+
+
+def _grid_mesh(n: int, size: float):
+    """An n x n vertex grid of side ``size`` in the z = 0 plane, two triangles per cell: (vertices, faces)."""
+    g = np.stack(np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n), indexing="ij"), -1).reshape(-1, 2)
+    q = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    F = np.concatenate([np.stack([q, q + n, q + 1], 1), np.stack([q + 1, q + n, q + n + 1], 1)])
+    return np.c_[g, np.zeros(len(g))], F
+
+
+def test_mesh_graph_geodesics_follow_the_mesh():
+    """A large mesh's geodesics (MeshGraphGeodesics: a vertex sample's regions along the mesh, joined where the
+    mesh joins them): on a plane within ~12% of the straight distance; on a sheet folded back onto itself 8 mm
+    apart — a palm on a thigh, in one mesh —, points facing each other across the gap are as far apart as the way
+    round the fold, not 8 mm."""
+    from o3dskin.geometry import _voxel_representatives
+
+    V, F = _grid_mesh(120, 1.0)
+    sample = _voxel_representatives(V, 1500)
+    geo = MeshGraphGeodesics(V, F, sample)
+    assert geo.region.shape == (len(V),) and set(np.unique(geo.region)) == set(range(len(sample)))
+    d = geo(0)
+    eu = np.linalg.norm(V[sample] - V[sample[0]], axis=1)
+    far = eu > 0.2
+    assert np.all(np.isfinite(d)) and np.all(d >= eu - 1e-9) and np.all(d[far] < 1.12 * eu[far])
+    # the fold: two 1 m x 0.3 m strips 8 mm apart, joined along their x = 1 edge by a strip of one cell
+    V2, F2 = _grid_mesh(100, 1.0)
+    V2 = V2[:, [0, 1, 2]] * np.array([1.0, 0.3, 1.0])
+    n2 = len(V2)
+    upper = V2 + np.array([0.0, 0.0, 0.008])
+    Vf = np.vstack([V2, upper])
+    edge_lo = np.flatnonzero(np.isclose(V2[:, 0], 1.0))
+    edge_lo = edge_lo[np.argsort(V2[edge_lo, 1])]
+    seam = np.concatenate([np.stack([edge_lo[:-1], edge_lo[1:], edge_lo[:-1] + n2], 1),
+                           np.stack([edge_lo[1:], edge_lo[1:] + n2, edge_lo[:-1] + n2], 1)])
+    Ff = np.concatenate([F2, F2[:, ::-1] + n2, seam])
+    sample = np.arange(0, len(Vf), 7)  # (both sheets sampled: an even voxel sample would take one of the two)
+    geo = MeshGraphGeodesics(Vf, Ff, sample)
+    lower = sample < n2
+    src = int(np.flatnonzero(lower)[np.argmin(np.linalg.norm(Vf[sample[lower]] - [0.0, 0.15, 0.0], axis=1))])
+    dst = int(np.flatnonzero(~lower)[np.argmin(np.linalg.norm(Vf[sample[~lower]] - [0.0, 0.15, 0.008], axis=1))])
+    assert np.linalg.norm(Vf[sample[src]] - Vf[sample[dst]]) < 0.03
+    assert geo(src)[dst] > 1.9  # (round the fold: 2 m)
+
+
+def test_large_mesh_mapped_through_its_graph_geodesics(tpl, monkeypatch):
+    """A mesh above _GRAPH_GEODESICS_FROM vertices (a scan's) gets its geodesics on the sample graph built along
+    it instead of a quadric decimation (seconds for 50k+ vertices): a remeshed body in a self-contact pose is mapped
+    as well (here with the threshold lowered to take a 13k-vertex remesh that way)."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(0).case(4, kind="remeshed", style="contact")
+    sh = clean(as_shape(c.points, c.faces))
+    assert sh.n_points > 6000
+    monkeypatch.setattr(corr_mod, "_GRAPH_GEODESICS_FROM", 6000)
+    seen = []
+    orig = corr_mod.MeshGraphGeodesics.__init__
+    monkeypatch.setattr(corr_mod.MeshGraphGeodesics, "__init__", lambda self, *a: seen.append(1) or orig(self, *a))
+    cor = correspond(tpl, sh, seed=4, shared_topology=False)
+    assert seen
+    e = _err(cor, c.template_points[sh.index_map])
+    assert e.mean() < 0.02, f"mean {e.mean() * 100:.1f} cm"  # (through the decimation: 1.43 cm)
 
 
 def test_self_contact_cloud(tpl):
