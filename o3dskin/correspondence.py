@@ -117,11 +117,11 @@ class SheetGeodesics:
 
 class MeshGraphGeodesics:
     """Geodesic distances between a sample of a large mesh's vertices, along the mesh: every vertex joins the
-    region of the sample vertex nearest it along the mesh's edges (one multi-source Dijkstra), and the sample points
-    of regions that meet (or meet a common region) are joined by their straight distance. The mesh's connectivity decides which regions
-    meet — limbs that touch stay apart, as on the mesh itself — and each source then costs a Dijkstra on the
-    sample's small graph. For meshes whose quadric decimation (Open3D) would take seconds: 1.4 s for a
-    54k-vertex body, 7 s for a 214k one."""
+    region of the sample vertex nearest it along the mesh's edges (one multi-source Dijkstra), and the sample
+    points of regions that meet (or meet a common region) are joined by their straight distance. The mesh's
+    connectivity decides which regions meet — limbs that touch stay apart, as on the mesh itself — and each source
+    then costs a Dijkstra on the sample's small graph. For meshes whose quadric decimation (Open3D) would take
+    seconds: 1.4 s for a 54k-vertex body, 7 s for a 214k one."""
 
     def __init__(self, points: np.ndarray, faces: np.ndarray, sample: np.ndarray):
         from scipy.sparse.csgraph import dijkstra
