@@ -9,6 +9,7 @@
     python benchmarks/bench_correspondence.py --sparse       # the main set's clouds with 3k and 8k points (sparse scans)
     python benchmarks/bench_correspondence.py --jointed      # the main set's bodies cut into a jointed mannequin's parts
     python benchmarks/bench_correspondence.py --coarse       # the main set's remeshes with 600 and 900 vertices (low-poly)
+    python benchmarks/bench_correspondence.py --dense        # the main set's remeshes with 40000 vertices (scan-sized)
 
 Cases come from the ground-truth generator (same topology, remeshed, point clouds with noise and holes;
 styles cycled, self-contact and walk frames included). A point counts as flipped when its mapped template point
@@ -42,6 +43,8 @@ def main():
     ap.add_argument("--jointed", action="store_true",
                     help="the main set's --n same-topology cases instead, each cut into 14 separate parts (a jointed "
                          "mannequin's: head, torso, upper arms, forearms, hands, thighs, shins, feet)")
+    ap.add_argument("--dense", action="store_true",
+                    help="the main set's --n remeshed cases instead, with 40000 vertices (scan-sized meshes)")
     ap.add_argument("--coarse", action="store_true",
                     help="the main set's --n remeshed cases instead, with 600 and with 900 vertices (low-poly meshes)")
     ap.add_argument("--hand-search", action="store_true",
@@ -60,6 +63,8 @@ def main():
                            ("remeshed", "contact", None), ("cloud", "walk", 25000), ("remeshed", "action", None)])]
     elif a.sparse:
         plan = [(a.seed, i, "cloud", styles[i % len(styles)], n, i) for n in (3000, 8000) for i in range(a.n)]
+    elif a.dense:
+        plan = [(a.seed, i, "remeshed", styles[i % len(styles)], 40000, i) for i in range(a.n)]
     elif a.coarse:
         plan = [(a.seed, i, "remeshed", styles[i % len(styles)], n, i) for n in (600, 900) for i in range(a.n)]
     elif a.jointed:
