@@ -126,10 +126,10 @@ class MeshGraphGeodesics:
     def __init__(self, points: np.ndarray, faces: np.ndarray, sample: np.ndarray):
         from scipy.sparse.csgraph import dijkstra
 
+        from .geometry import _unique_edges
+
         n, m = len(points), len(sample)
-        e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-        key = np.unique(e[:, 0] * n + e[:, 1])  # (the edges once each: np.unique over rows is ~40x slower)
-        e = np.stack([key // n, key % n], axis=1)
+        e = _unique_edges(faces, n)[0]
         w = np.maximum(np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1), 1e-12)
         G = sp.csr_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n))
         sample = np.asarray(sample, np.int64)
@@ -1672,9 +1672,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             # points around one limb (the hands' refits): only the triangles that can explain them — beyond
             # _EXPLAIN_REACH x diag of every point, a triangle's explanation is below e^-25 — get a search structure
             lo, hi = Q.min(0) - _EXPLAIN_REACH * diag, Q.max(0) + _EXPLAIN_REACH * diag
-            corners = posed[Fm]
-            near = np.flatnonzero(np.all((corners.max(1) >= lo) & (corners.min(1) <= hi), axis=1))
-            if len(near) < _EXPLAIN_LOCAL * len(Fm):
+            near = None
+            if np.any(lo > posed.min(0)) or np.any(hi < posed.max(0)):  # (else every triangle can)
+                corners = posed[Fm]
+                near = np.flatnonzero(np.all((corners.max(1) >= lo) & (corners.min(1) <= hi), axis=1))
+            if near is not None and len(near) < _EXPLAIN_LOCAL * len(Fm):
                 faces = near
                 surface = ClosestOnMesh(posed, Fm[near])
             else:

@@ -546,12 +546,21 @@ def midpoint_subdivision(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
                                                                                         F.max() >= len(V))):
         raise GeometryError(f"midpoint_subdivision: expected (n, 3) points and (m, 3) faces indexing them, got "
                             f"{V.shape} and {F.shape}")
-    corners = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])  # each face's edges 01, 12, 20
-    edges, inv = np.unique(np.sort(corners, axis=1), axis=0, return_inverse=True)
+    edges, inv = _unique_edges(F, len(V))
     ab, bc, ca = (len(V) + inv.reshape(3, -1))
     a, b, c = F.T
     F2 = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
     return np.vstack([V, 0.5 * (V[edges[:, 0]] + V[edges[:, 1]])]), F2
+
+
+def _unique_edges(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(edges (e, 2), each lower vertex first, sorted; the edge of each face corner pair, (3 m,): the faces' edges
+    01, then 12, then 20) of a triangle mesh of ``n`` vertices (one key per edge: ``np.unique`` over rows is ~40x
+    slower)."""
+    F = np.asarray(faces, np.int64)
+    corners = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    key, inv = np.unique(corners[:, 0] * n + corners[:, 1], return_inverse=True)
+    return np.stack([key // n, key % n], axis=1), inv.ravel()
 
 
 def vertex_areas(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -1284,14 +1293,14 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
         normals = estimate_point_normals(points, neighbours)
         if n <= orient_max:
             ev = outside_evidence(points, normals, voxel=_evidence_voxel(points, neighbours)) \
-                if orientation == "outside" else np.zeros(n)
+                if orientation == "outside" else None
             normals = orient_normals(points, normals, neighbours[:, :_ORIENT_K], evidence=ev)
         else:
             sub = _voxel_representatives(points, orient_max)
             Q = points[sub]
             tq = cKDTree(Q)
             ev = outside_evidence(Q, normals[sub], points, voxel=_evidence_voxel(points, neighbours)) \
-                if orientation == "outside" else np.zeros(len(Q))
+                if orientation == "outside" else None
             sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1], evidence=ev)
             nb = _query_coherent(tq, points, 4)[1]
             # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
@@ -1305,7 +1314,7 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
     vote = _outward_vote(points[vs], normals[vs])
     evidenced = 0.0
     if not use_given:
-        evidenced = float(np.mean(ev != 0))
+        evidenced = 0.0 if ev is None else float(np.mean(ev != 0))
         report["outside_evidence"] = round(evidenced, 4)  # (the share of points it decided)
     if vote < 0 and evidenced < _EVIDENCE_ENOUGH:  # (with enough evidence the outside said which way is out)
         normals, vote = -normals, -vote
