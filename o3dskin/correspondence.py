@@ -1610,8 +1610,29 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         Rw, trans = full_fit(c, r)
         return Rw, trans, r.residual(Rw, trans), r.c.copy(), r.scale
 
-    # the best few at once (two cores)
-    fulls = fork_map(full_result, cands[:n_full], _WORKERS, fork=False)
+    # the facing test (below): the chosen labelling and its relatives (its mirror — the body turned to face the
+    # other way —, feet or hands swapped) fitted with a plausible human shape only (the template's body-shape
+    # model, no free-form displacement, which can reshape a back into a front or bend crossed legs onto straight
+    # ones); a body facing the wrong way fits worse
+    face0 = reg.resampled(_FACING_POINTS, seed + 4)
+
+    def facing_fit(cc):
+        face = face0.copy()
+        face.c[:] = 0.0
+        if face.b is not None:
+            face.b[:] = 0.0
+        face.scale = cc["scale"]
+        R2, t2 = cc["Rw"], cc["trans"]
+        for max_d, cmin in schedule:
+            R2, t2, _ = face.step(R2, t2, max_d, cmin, anchors=(cc["ids"], cc["tgt"]),
+                                  anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
+        return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
+
+    # the best few at once (two cores); a single one is the choice already, and its facing test runs beside it
+    early = _relatives(cands[0], cands, _FACING_KINDS) if n_full == 1 else []
+    done = fork_map(_call, [partial(full_result, x) for x in cands[:n_full]]
+                    + [partial(facing_fit, x) for x in ([cands[0]] + early if early else [])], _WORKERS, fork=False)
+    fulls, early_fits = done[:n_full], done[n_full:]
     info["t_full"] = time.perf_counter() - t0
     for j, (c, (Rw, trans, res, shape_j, scale_j)) in enumerate(zip(cands, fulls)):
         info[f"hypothesis_{c['h']}_residual"] = res
@@ -1623,27 +1644,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best
-    # the facing test: the chosen labelling and its relatives (its mirror — the body turned to face the other
-    # way —, feet or hands swapped) fitted with a plausible human shape only (the template's body-shape model, no
-    # free-form displacement, which can reshape a back into a front or bend crossed legs onto straight ones); a
-    # body facing the wrong way fits worse
     rel = _relatives(c, cands, _FACING_KINDS)
     if rel:  # (a template without a shape model: pose and scale only)
-        face0 = reg.resampled(_FACING_POINTS, seed + 4)
-
-        def facing_fit(cc):
-            face = face0.copy()
-            face.c[:] = 0.0
-            if face.b is not None:
-                face.b[:] = 0.0
-            face.scale = cc["scale"]
-            R2, t2 = cc["Rw"], cc["trans"]
-            for max_d, cmin in schedule:
-                R2, t2, _ = face.step(R2, t2, max_d, cmin, anchors=(cc["ids"], cc["tgt"]),
-                                      anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
-            return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
-
-        fits = fork_map(facing_fit, [c] + rel, _WORKERS, fork=False)
+        fits = early_fits if early else fork_map(facing_fit, [c] + rel, _WORKERS, fork=False)
         info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
         k = int(np.argmin(fits[1:])) + 1
         if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
