@@ -444,7 +444,8 @@ def compute_basis(shape_or_points: Any, faces: Any = None, k: int = 120, *, subs
                         "surface samples")
         info["subsample"] = f"{m_s} surface samples"
     elif F is not None:
-        import open3d as o3d
+        from ._lazy import open3d
+        o3d = open3d()
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(P), o3d.utility.Vector3iVector(F.astype(np.int32)))
         dec = mesh.simplify_quadric_decimation(int(2 * target))
         V2, F2 = _compact_mesh(np.asarray(dec.vertices), np.asarray(dec.triangles).astype(np.int64))
@@ -649,7 +650,8 @@ def geodesic_extremities(shape: Any, k: int = 5, *, max_points: int = 20000, rad
         to_full = cKDTree(P).query(work_P, k=1, workers=-1)[1]
     elif n > max_points:
         if work_F is not None:
-            import open3d as o3d
+            from ._lazy import open3d
+            o3d = open3d()
             mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(P),
                                              o3d.utility.Vector3iVector(F.astype(np.int32)))
             dec = mesh.simplify_quadric_decimation(int(2 * max_points))

@@ -12,9 +12,11 @@ import math
 import os
 import sys
 import time
-import types
 import warnings
 from pathlib import Path
+
+from ._lazy import _Deferred, _install, _withdraw
+from ._lazy import import_open3d_deferring_dash as _import_open3d_deferring_dash
 
 RIG_OUTPUTS = (".npz", ".glb")
 ANIMATE_OUTPUTS = (".glb", ".npz", ".gif", ".mp4", ".png")
@@ -461,53 +463,6 @@ def _one_line(e: BaseException) -> str:
     return msg or type(e).__name__
 
 
-class _Deferred(types.ModuleType):
-    """A stand-in for module ``module`` (or, with ``attr``, for that attribute of it) which an import chain pulls
-    in and no command uses: the real one is imported the first time anything of it is used (so nothing breaks, it
-    only costs then). :func:`_install` puts module stand-ins in place, :func:`_withdraw` takes them out."""
-
-    def __init__(self, module: str, attr: str | None = None):
-        super().__init__(module if attr is None else f"{module}.{attr}")
-        self._module, self._attr = module, attr
-
-    def _target(self):
-        import importlib
-
-        if self._attr is None:
-            _withdraw([self])  # (so that the import below finds the real module)
-            return importlib.import_module(self._module)
-        return getattr(importlib.import_module(self._module), self._attr)
-
-    def __getattr__(self, attr):
-        if attr.startswith("__"):  # (probes such as __path__ or __file__: a stand-in has none)
-            raise AttributeError(attr)
-        return getattr(self._target(), attr)
-
-    def __call__(self, *args, **kwargs):
-        return self._target()(*args, **kwargs)
-
-
-def _install(stubs: list) -> list:
-    """Module stand-ins into ``sys.modules`` (and onto their parent module, as an import would); returns them."""
-    for stub in stubs:
-        sys.modules[stub.__name__] = stub
-        parent, _, attr = stub.__name__.rpartition(".")
-        if parent in sys.modules:
-            setattr(sys.modules[parent], attr, stub)
-    return stubs
-
-
-def _withdraw(stubs: list) -> None:
-    """Stand-ins out of ``sys.modules`` and their parent: a later import gets the real module (references already
-    taken to a stand-in keep working through it)."""
-    for stub in stubs:
-        if sys.modules.get(stub.__name__) is stub:
-            del sys.modules[stub.__name__]
-        parent, _, attr = stub.__name__.rpartition(".")
-        if parent in sys.modules and vars(sys.modules[parent]).get(attr) is stub:
-            delattr(sys.modules[parent], attr)
-
-
 # numpy submodules SciPy's array-API layer touches while it imports (it copies numpy's whole namespace) and no
 # command uses: f2py (~0.1 s, it compiles ~60 regular expressions), testing (unittest and friends), ma
 _UNUSED_NUMPY = ("f2py", "testing", "ma")
@@ -519,33 +474,6 @@ def _defer_unused_numpy() -> list:
 
     return _install([_Deferred("numpy." + m) for m in _UNUSED_NUMPY
                      if "numpy." + m not in sys.modules and m not in vars(numpy)])
-
-
-def _import_open3d_deferring_dash() -> None:
-    """Import Open3D with its plotly viewer's imports (Dash, plotly) deferred.
-
-    ``import open3d`` imports Dash (web-app framework of ``o3d.visualization.draw_plotly``) and plotly
-    unconditionally: ~0.25 s and ~0.04 s of a command's start-up, spent on a viewer no command uses. While Open3D
-    imports, ``dash`` and ``plotly.graph_objects`` are stand-ins whose names (``html``, ``dcc``, ``Dash``; any of
-    plotly's figure classes) resolve to the real packages on first use; the stand-ins are then removed, so any
-    later ``import dash`` or ``import plotly`` gets the real package.
-    """
-    if any(m in sys.modules for m in ("open3d", "dash", "plotly")):
-        return
-    dash = types.ModuleType("dash")  # (a plain module: ``from dash import html`` must not import Dash)
-    dash.html, dash.dcc, dash.Dash = _Deferred("dash", "html"), _Deferred("dash", "dcc"), _Deferred("dash", "Dash")
-    plotly = types.ModuleType("plotly")
-    sys.modules.update(dash=dash, plotly=plotly)
-    stubs = _install([_Deferred("plotly.graph_objects")])
-    try:
-        import open3d  # noqa: F401
-    except ImportError:
-        pass  # reported by the command that needs it
-    finally:
-        _withdraw(stubs)
-        for name, stub in (("dash", dash), ("plotly", plotly)):
-            if sys.modules.get(name) is stub:
-                del sys.modules[name]
 
 
 def main(argv=None) -> int:

@@ -1017,8 +1017,8 @@ def _geodesic_domain(shape, max_points: int, seed: int):
             idx = _voxel_representatives(P, max_points)
             geo = MeshGraphGeodesics(P, shape.faces, idx)
             return P[idx], None, np.bincount(geo.region, weights=vertex_areas(P, shape.faces), minlength=len(idx)), geo
-        import open3d as o3d
-
+        from ._lazy import open3d
+        o3d = open3d()
         from .basis import _compact_mesh
 
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(P),

@@ -184,7 +184,8 @@ class Shape:
 
     def to_open3d(self):
         """An ``open3d.geometry.TriangleMesh`` (meshes) or ``PointCloud`` (points) copy."""
-        import open3d as o3d
+        from ._lazy import open3d
+        o3d = open3d()
         if self.is_mesh:
             g = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.points),
                                           o3d.utility.Vector3iVector(self.faces.astype(np.int32)))
@@ -216,7 +217,8 @@ class Shape:
 # loading / conversion
 # ----------------------------------------------------------------------------------------------
 def _quiet_o3d():
-    import open3d as o3d
+    from ._lazy import open3d
+    o3d = open3d()
     return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
 
 
@@ -342,8 +344,8 @@ def _read_obj(p: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None
 def _read_gltf(p: Path):
     """(points, faces) of a .glb/.gltf: Open3D's reader, or the rigged-glTF reader where Open3D finds no
     triangles (skinned characters, several meshes)."""
-    import open3d as o3d
-
+    from ._lazy import open3d
+    o3d = open3d()
     m = o3d.io.read_triangle_mesh(str(p))
     if len(m.triangles):
         return np.asarray(m.vertices), np.asarray(m.triangles)
@@ -410,7 +412,8 @@ def load_geometry(path: str | os.PathLike, *, without_open3d: bool = False) -> S
             return shape
     if without_open3d:
         return None
-    import open3d as o3d
+    from ._lazy import open3d
+    o3d = open3d()
     points = normals = colors = None
     faces = None
     try:
@@ -467,7 +470,8 @@ def as_shape(obj: Any, faces: Any = None, *, name: str | None = None) -> Shape:
     if isinstance(obj, (str, os.PathLike)):
         return load_geometry(obj)
     try:
-        import open3d as o3d
+        from ._lazy import open3d
+        o3d = open3d()
     except ImportError:  # pragma: no cover - open3d is a hard dependency
         o3d = None
     if o3d is not None:
@@ -1221,7 +1225,8 @@ def _orient_mesh(points: np.ndarray, faces: np.ndarray, labels: np.ndarray, repo
     ekey = e[:, 0] * n + e[:, 1]
     _, cnt = np.unique(ekey, return_counts=True)
     if np.any(cnt > 1):
-        import open3d as o3d
+        from ._lazy import open3d
+        o3d = open3d()
         m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(points),
                                       o3d.utility.Vector3iVector(faces.astype(np.int32)))
         ok = False
@@ -1326,8 +1331,8 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
 def _outside_parts(W: np.ndarray, F: np.ndarray, lab: np.ndarray, big: np.ndarray, parts: np.ndarray) -> np.ndarray:
     """The ``parts`` (component labels of faces' vertices) whose vertices lie mostly outside the surface made of
     the ``big`` components (Open3D ray-casting occupancy; an open surface counts what its rays say)."""
-    import open3d as o3d
-
+    from ._lazy import open3d
+    o3d = open3d()
     fl = lab[F[:, 0]]
     Fb = F[big[fl]]
     if len(Fb) == 0:

@@ -528,8 +528,8 @@ def _local_side(P: np.ndarray, N: np.ndarray, tree: cKDTree, Q: np.ndarray, k: i
 
 
 def _occupancy(P: np.ndarray, faces: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
+    from ._lazy import open3d
+    o3d = open3d()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(P.astype(np.float32)), o3d.core.Tensor(np.asarray(faces).astype(np.uint32)))
     return scene.compute_occupancy(o3d.core.Tensor(np.asarray(Q, np.float32).reshape(-1, 3)), nsamples=7).numpy() > 0.5

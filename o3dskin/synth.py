@@ -104,8 +104,8 @@ class Case:
 
 
 def _write_ply(path: Path, points: np.ndarray, faces: np.ndarray) -> None:
-    import open3d as o3d
-
+    from ._lazy import open3d
+    o3d = open3d()
     if len(faces):
         m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(points), o3d.utility.Vector3iVector(faces.astype(np.int32)))
         ok = o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, compressed=False, print_progress=False)
@@ -150,8 +150,9 @@ class ClosestOnMesh:
     def __init__(self, V: np.ndarray, F: np.ndarray):
         import threading
 
-        import open3d as o3d
+        from ._lazy import open3d
 
+        o3d = open3d()
         self.V, self.F = V, F
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
@@ -160,8 +161,8 @@ class ClosestOnMesh:
 
     def __call__(self, query: np.ndarray):
         """(points, triangle ids, barycentric) of the closest surface point of each query (m, 3)."""
-        import open3d as o3d
-
+        from ._lazy import open3d
+        o3d = open3d()
         q = o3d.core.Tensor(np.asarray(query).astype(np.float32))
         if not self._ready:
             with self._lock:  # the first query builds the hierarchy: once, whichever thread asks first
@@ -196,8 +197,8 @@ def remesh(V: np.ndarray, F: np.ndarray, n_vertices: int, rng: np.random.Generat
 
     Returns (vertices, faces, triangle ids, barycentric) of the new vertices on the input surface.
     """
-    import open3d as o3d
-
+    from ._lazy import open3d
+    o3d = open3d()
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F.astype(np.int32)))
     tri, bary = surface_samples(V, F, 80000, rng)
     pts = np.einsum("nk,nkd->nd", bary, V[F[tri]])

@@ -173,8 +173,8 @@ class Template:
 
     def to_open3d(self):
         """The rest surface as an ``open3d.geometry.TriangleMesh`` (or PointCloud if there are no faces)."""
-        import open3d as o3d
-
+        from ._lazy import open3d
+        o3d = open3d()
         if len(self.faces):
             m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices),
                                           o3d.utility.Vector3iVector(self.faces.astype(np.int32)))

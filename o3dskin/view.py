@@ -193,7 +193,8 @@ def virtual_display(width: int = 1280, height: int = 1024, depth: int = 24,
 
 def _o3d():
     try:
-        import open3d as o3d
+        from ._lazy import open3d
+        o3d = open3d()
     except ImportError as e:  # pragma: no cover - the package needs open3d
         raise RenderError("open3d is not installed: pip install o3dskin[cpu] (or o3dskin[cuda])") from e
     return o3d

@@ -476,6 +476,26 @@ def test_open3d_import_defers_dash():
     _python_checks(code)
 
 
+def test_the_library_gets_open3d_without_dash_too():
+    """o3dskin's own modules import Open3D through the same deferral (a script calling rig() does not pay for Dash
+    either); an Open3D imported before o3dskin is left as it is."""
+    _python_checks(
+        "import sys\n"
+        "import numpy as np\n"
+        "from o3dskin.geometry import as_shape\n"
+        "g = as_shape(np.random.default_rng(0).random((200, 3))).to_open3d()\n"
+        "assert 'open3d' in sys.modules and 'dash' not in sys.modules and 'plotly' not in sys.modules\n"
+        "assert len(g.points) == 200\n"
+    )
+    _python_checks(
+        "import sys\n"
+        "import open3d\n"
+        "had = 'dash' in sys.modules\n"
+        "from o3dskin._lazy import open3d as get\n"
+        "assert get() is open3d and ('dash' in sys.modules) == had\n"
+    )
+
+
 def _python_checks(code: str) -> None:
     """Run ``code`` (assertions) in a fresh interpreter: what a command's own process imports."""
     out = subprocess.run([sys.executable, "-c", code + "print('ok')\n"], capture_output=True, text=True, timeout=120)
