@@ -747,8 +747,11 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
                           own=own, rng=rng, lam_bones=lam_bones))
 
     def propose(h):
+        """The hand's turns to try, and how well the registered hand explains the points near it (the
+        refits' yardstick: computed here, beside the other hand's)."""
         w = h["wrist"]
-        return _hand_proposals(posed[h["tv"]] - w, P[h["near"]] - w, P[h["own"]] - w, 0.15 * h["reach"], h["rng"])
+        return (_hand_proposals(posed[h["tv"]] - w, P[h["near"]] - w, P[h["own"]] - w, 0.15 * h["reach"], h["rng"]),
+                explained(posed, h["local"])[0])
 
     def fit(job):
         h, Q = job
@@ -758,14 +761,14 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
                                  _HAND_STEPS)
         return explained(posed_h[:nv], h["local"])[0], R[h["chain"]]
 
-    turns = fork_map(propose, hands, _WORKERS)
-    hands, turns = [h for h, hq in zip(hands, turns) if hq], [hq for hq in turns if hq]  # (nothing to try)
+    proposed = fork_map(propose, hands, _WORKERS)
+    keep = [j for j, (hq, _) in enumerate(proposed) if hq]  # (nothing to try)
+    hands, turns, e0s = [hands[j] for j in keep], [proposed[j][0] for j in keep], [proposed[j][1] for j in keep]
     jobs = [(h, Q) for h, hq in zip(hands, turns) for Q in [np.eye(3)] + hq]
     done = iter(fork_map(fit, jobs, _WORKERS))
     R_out, changed = Rw.copy(), []
-    for h, hq in zip(hands, turns):
+    for h, hq, e0 in zip(hands, turns, e0s):
         cands = [next(done) for _ in range(1 + len(hq))]  # the identity turn first
-        e0 = explained(posed, h["local"])[0]
         qs = [float(c_[0].mean()) for c_ in cands]
         info[f"{h['side']}_search"] = [round(float(e0.mean()), 4)] + [round(q, 4) for q in qs]
         j = int(np.argmax(qs))
