@@ -476,6 +476,30 @@ def test_open3d_import_defers_dash():
     _python_checks(code)
 
 
+def test_the_command_line_imports_scipy_spatial_without_its_unused_parts():
+    """Before the cleaning is forked off, ``scipy.spatial`` is imported without ``distance`` (and so without
+    ``scipy.special``) and ``transform``; afterwards both are there as usual, real on first use."""
+    _python_checks(
+        "import sys\n"
+        "import o3dskin.cli as cli\n"
+        "stubs, kept = cli._defer_unused_numpy(), cli._defer_unused_scipy()\n"
+        "import scipy.sparse\n"
+        "from o3dskin.geometry import clean\n"
+        "assert 'scipy.special' not in sys.modules\n"
+        "assert isinstance(sys.modules['scipy.spatial.transform'], cli._Deferred)\n"
+        "cli._withdraw(stubs + kept)\n"
+        "cli._reattach(kept)\n"
+        "assert 'scipy.spatial.transform' not in sys.modules and 'scipy.spatial.distance' not in sys.modules\n"
+        "import scipy.spatial\n"
+        "assert scipy.spatial.transform.Rotation.identity().as_quat()[3] == 1.0\n"
+        "assert scipy.spatial.distance.cdist([[0, 0]], [[3, 4]])[0, 0] == 5.0\n"
+        "assert abs(scipy.spatial.geometric_slerp([1, 0], [0, 1], 0.5)[0] - 0.5 ** 0.5) < 1e-12\n"
+        "import scipy.spatial.transform as tr, scipy.spatial.distance as di\n"
+        "assert scipy.spatial.transform is tr and scipy.spatial.distance is di and di.__file__\n"
+        "from scipy.optimize import least_squares\n"
+    )
+
+
 def test_the_library_gets_open3d_without_dash_too():
     """o3dskin's own modules import Open3D through the same deferral (a script calling rig() does not pay for Dash
     either); an Open3D imported before o3dskin is left as it is."""
