@@ -602,6 +602,47 @@ def test_outside_evidence_reads_which_way_is_out():
     assert np.mean(ev_open != 0) < 0.2 and np.mean(ev_open == -1) < 0.01
 
 
+def test_the_outside_of_a_voxel_grid_is_what_reaches_its_border():
+    """The free voxels connected to the grid's border through shared faces, as a breadth-first flood fill finds
+    them: random grids of every density (winding free paths), a closed box's inside left out, edge and corner
+    contacts not joining."""
+    from collections import deque
+
+    from o3dskin.geometry import _outside_of
+
+    def flood(free):
+        out = np.zeros(free.shape, bool)
+        todo = deque(tuple(v) for v in np.argwhere(free)
+                     if any(c in (0, d - 1) for c, d in zip(v, free.shape)))
+        for v in todo:
+            out[v] = True
+        while todo:
+            v = todo.popleft()
+            for ax in range(3):
+                for step in (-1, 1):
+                    w = list(v)
+                    w[ax] += step
+                    w = tuple(w)
+                    if 0 <= w[ax] < free.shape[ax] and free[w] and not out[w]:
+                        out[w] = True
+                        todo.append(w)
+        return out
+
+    rng = np.random.default_rng(3)
+    for density in (0.25, 0.35, 0.5, 0.7, 0.95):
+        free = rng.random((9, 11, 7)) < density
+        assert np.array_equal(_outside_of(free), flood(free)), density
+    box = np.ones((8, 8, 8), bool)
+    box[2:6, 2:6, 2:6] = False  # a closed wall ...
+    box[3:5, 3:5, 3:5] = True  # ... around an inside
+    out = _outside_of(box)
+    assert out[0, 0, 0] and not out[3:5, 3:5, 3:5].any() and out.sum() == box.sum() - 8
+    diag = np.zeros((3, 3, 3), bool)
+    diag[0, 0, 0] = diag[1, 1, 1] = True  # a corner contact only: the centre stays enclosed
+    assert np.array_equal(_outside_of(diag), diag & ~np.pad(np.ones((1, 1, 1), bool), 1))
+    assert not _outside_of(np.zeros((4, 4, 4), bool)).any() and _outside_of(np.ones((4, 4, 4), bool)).all()
+
+
 def test_orient_normals_by_evidence_outweighs_wrong_votes():
     """Evidence for half the points, 15% of it wrong: the signed-Laplacian solve still turns (nearly) every
     normal outward (a vote is outweighed by its neighbours'); no evidence at all: the tree's own answer."""
