@@ -203,6 +203,9 @@ def cmd_rig(a) -> int:
     tpl = _template(a.template, a.rig)
     if ahead is not None:
         shape, cleaning = ahead
+        from .correspondence import prepare_template
+
+        prepare_template(tpl)  # (while the cleaning runs in its own process)
     else:
         cleaning = None
         shape = _scaled(_load_target(target), a.scale)

@@ -1304,6 +1304,17 @@ def _known_map(template, shape, reg, info, seed, t0, k):
                           _template=template, _target=shape)
 
 
+def prepare_template(template: Template) -> None:
+    """Load (or compute and cache) the template's data :func:`correspond` uses — its tips' geodesic fields and rings,
+    spectral basis, joint regressor — ahead of the first call, e.g. while a target is still being read or cleaned
+    elsewhere (the command line cleans a point cloud in a forked process meanwhile). The same data the first call
+    would build; ~0.05 s for the embedded template from the disk cache."""
+    from .skeleton_transfer import joint_regressor
+
+    _template_data(template)
+    joint_regressor(template)
+
+
 def correspond(template: Template, target, *, k: int = 50, landmarks=None, refine: bool = True, seed: int = 0,
                max_basis_points: int = 6000, n_hypotheses: int = 2, n_registrations: int = 2,
                shared_topology: bool = True, hand_search: bool = False, progress=None) -> Correspondence:

@@ -883,3 +883,23 @@ def test_a_wrong_arm_of_a_reliable_map_is_named(tpl):
     parts = bone_parts(tpl.skeleton)
     arm_l = parts[np.asarray(tpl.weights.argmax(1)).ravel()[cKDTree(tpl.vertices).query(gt)[1]]] == "arm_l"
     assert _err(cor, gt)[arm_l].mean() > 0.1  # measured 0.19 m (its hand 0.43, the right arm, also named, 0.09)
+
+
+def test_prepare_template_builds_what_the_first_correspondence_uses():
+    """``prepare_template`` leaves on a fresh template the data ``correspond`` would build on its first call (so
+    that call finds it: nothing of the template's is built again), and that data is the same either way."""
+    from o3dskin.correspondence import _template_data, prepare_template
+    from o3dskin.template import load_template
+
+    fresh = load_template()
+    assert not fresh._cache.get("corr_v2")
+    prepare_template(fresh)
+    keys = set(fresh._cache)
+    assert "corr_v2" in keys and any(isinstance(k, tuple) and k[0] == "joint_regressor" for k in keys)
+    before = {k: id(v) for k, v in fresh._cache.items()}
+    td = _template_data(fresh)
+    R = joint_regressor(fresh)
+    assert {k: id(v) for k, v in fresh._cache.items()} == before  # (found, not built again)
+    other = load_template()
+    assert np.array_equal(td["tips"], _template_data(other)["tips"])
+    assert (R != joint_regressor(other)).nnz == 0
