@@ -48,14 +48,16 @@ def _install(stubs: list) -> list:
     return stubs
 
 
-def _withdraw(stubs: list) -> None:
+def _withdraw(stubs: list, keep_attributes: bool = False) -> None:
     """Stand-ins out of ``sys.modules`` and their parent: a later import gets the real module (references already
-    taken to a stand-in keep working through it)."""
+    taken to a stand-in keep working through it). ``keep_attributes``: left as attributes of their parent (a
+    submodule its package's namespace carries, such as ``scipy.spatial.transform``: the attribute then resolves to
+    the real module on first use)."""
     for stub in stubs:
         if sys.modules.get(stub.__name__) is stub:
             del sys.modules[stub.__name__]
         parent, _, attr = stub.__name__.rpartition(".")
-        if parent in sys.modules and vars(sys.modules[parent]).get(attr) is stub:
+        if not keep_attributes and parent in sys.modules and vars(sys.modules[parent]).get(attr) is stub:
             delattr(sys.modules[parent], attr)
 
 

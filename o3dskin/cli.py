@@ -482,24 +482,13 @@ def _defer_unused_numpy() -> list:
 def _defer_unused_scipy() -> list:
     """Stand-ins for the parts of ``scipy.spatial`` its ``__init__`` imports and no command uses: ``distance``
     (which imports ``scipy.special``) and ``transform`` (~0.08 s of a command's start-up, before the cleaning is
-    forked off; until :func:`_withdraw`). ``geometric_slerp``'s ``euclidean`` resolves to the real one on first
-    use."""
+    forked off; until :func:`_withdraw`, which leaves them as the package's attributes). ``geometric_slerp``'s
+    ``euclidean`` resolves to the real one on first use."""
     if "scipy.spatial" in sys.modules:
         return []
     distance = _Deferred("scipy.spatial.distance")
     distance.euclidean = _Deferred("scipy.spatial.distance", "euclidean")  # (taken at import: stays deferred)
     return _install([distance, _Deferred("scipy.spatial.transform")])
-
-
-def _reattach(stubs: list) -> None:
-    """Stand-ins :func:`_withdraw` took out put back as attributes of their parent module where it has none (not
-    into ``sys.modules``): ``scipy.spatial.transform`` and the like, which the package's namespace carries, then
-    resolve to the real module on first use."""
-    for stub in stubs:
-        parent, _, attr = stub.__name__.rpartition(".")
-        mod = sys.modules.get(parent)
-        if mod is not None and attr not in vars(mod):
-            setattr(mod, attr, stub)
 
 
 def main(argv=None) -> int:
@@ -516,8 +505,8 @@ def main(argv=None) -> int:
             a.started = a.ahead(a) if getattr(a, "ahead", None) else None  # (work that can overlap the imports)
             _import_open3d_deferring_dash()
         finally:
-            _withdraw(stubs + kept)
-            _reattach(kept)
+            _withdraw(stubs)
+            _withdraw(kept, keep_attributes=True)
         return _dispatch(a)
     finally:  # work started ahead and not taken (the command failed first) is stopped, not left running
         if getattr(a, "started", None) is not None:

@@ -1658,7 +1658,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best
-    rel = _relatives(c, cands, _FACING_KINDS)
+    rel = early if n_full == 1 else _relatives(c, cands, _FACING_KINDS)  # (one full registration: c is cands[0])
     if rel:  # (a template without a shape model: pose and scale only)
         fits = early_fits if early else fork_map(facing_fit, [c] + rel, _WORKERS, fork=False)
         info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]

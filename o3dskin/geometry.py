@@ -1168,8 +1168,6 @@ def _outside_of(free: np.ndarray) -> np.ndarray:
     axes are joined), those with a voxel on the border. (Four times faster than flood-fill sweeps, the same
     voxels.)"""
     shape = free.shape
-    if free.size == 0:
-        return np.zeros(shape, bool)
     starts = free.copy()
     starts[:, :, 1:] &= ~free[:, :, :-1]
     run = np.cumsum(starts.ravel(), dtype=np.int64).reshape(shape) - 1  # (at a free voxel: its run's number)
