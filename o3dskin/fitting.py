@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.spatial import cKDTree
 
 from .geometry import _cross
@@ -220,6 +221,20 @@ def _bone_groups(S: np.ndarray, parents: np.ndarray, dense_share: float = 0.3):
 
 
 _BLOCK_PAIRS = 500  # pairs from which the normal equations are block-sparse
+
+
+def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``cho_solve(cho_factor(A), b)`` for a symmetric positive definite float64 ``A``: the same LAPACK routines
+    (``potrf``, ``potrs``) without SciPy's per-call wrapping (~0.15 ms a solve; registrations make hundreds)."""
+    if not (np.isfinite(A).all() and np.isfinite(b).all()):
+        raise ValueError("array must not contain infs or NaNs")
+    c, info = dpotrf(A, lower=False, clean=False)
+    if info != 0:
+        raise LinAlgError(f"{info}-th leading minor not positive definite" if info > 0 else "illegal value in potrf")
+    x, info = dpotrs(c, b, lower=False)
+    if info != 0:
+        raise LinAlgError("illegal value in potrs")
+    return x
 
 
 class LBSRegistration:
@@ -457,16 +472,21 @@ class LBSRegistration:
         # built every step: the quick build pays (sliding midpoint, larger leaves, not compacted: ~20% less than the
         # default build + query here, the same neighbours)
         tree_P = cKDTree(P[: self.ns], leafsize=32, balanced_tree=False, compact_nodes=False)
-        d1, i1 = tree_P.query(self.T, workers=workers)  # target -> template
-        ok1 = (d1 < max_dist) & (np.sum(Pn[i1] * self.Tn, 1) > cos_min)
+        # (the searches bounded by ``max_dist``: the same neighbours within it, a pair beyond is rejected anyway)
+        d1, i1 = tree_P.query(self.T, distance_upper_bound=max_dist, workers=workers)  # target -> template
+        t1 = np.flatnonzero(d1 < max_dist)
+        i1 = i1[t1]
+        keep = np.sum(Pn[i1] * self.Tn[t1], 1) > cos_min
+        i1, t1 = i1[keep], t1[keep]
         if not both_ways:
-            return i1[ok1], self.T[ok1], self.Tn[ok1]
-        d2, j2 = self.tree_T.query(P[self.tsel], workers=workers)
-        ok2 = (d2 < max_dist) & (np.sum(Pn[self.tsel] * self.Tn[j2], 1) > cos_min)
-        vi = np.concatenate([i1[ok1], self.tsel[ok2]])
-        tp = np.concatenate([self.T[ok1], self.T[j2[ok2]]])
-        nn = np.concatenate([self.Tn[ok1], self.Tn[j2[ok2]]])
-        return vi, tp, nn
+            return i1, self.T[t1], self.Tn[t1]
+        d2, j2 = self.tree_T.query(P[self.tsel], distance_upper_bound=max_dist, workers=workers)
+        v2 = np.flatnonzero(d2 < max_dist)
+        j2 = j2[v2]
+        keep = np.sum(Pn[self.tsel[v2]] * self.Tn[j2], 1) > cos_min
+        v2, j2 = v2[keep], j2[keep]
+        t = np.concatenate([t1, j2])
+        return np.concatenate([i1, self.tsel[v2]]), self.T[t], self.Tn[t]
 
     def residual(self, Rw, trans, max_dist=0.05, cos_min=0.3) -> float:
         P, _, _ = self.posed(Rw, trans)
@@ -565,8 +585,8 @@ class LBSRegistration:
             reg[-1] = 1e-6 * scale
         A[np.diag_indices_from(A)] += reg
         try:
-            delta = -cho_solve(cho_factor(A), g)
-        except np.linalg.LinAlgError:
+            delta = -_cho_solve(A, g)
+        except LinAlgError:
             return Rw, trans, np.inf
         omega = delta[: 3 * B].reshape(B, 3)
         # a bone turns with the increments of itself and of all its ancestors
@@ -708,7 +728,7 @@ class LBSRegistration:
             g2[place] = g
             return A2, g2
         order = np.argsort(place)
-        return A[np.ix_(order, order)].astype(np.float64), g[order].astype(np.float64)
+        return A.take(order, 0).take(order, 1).astype(np.float64), g[order].astype(np.float64)  # (take: ~3x quicker than np.ix_)
 
     def _single(self, name: str) -> np.ndarray:
         """Template array ``name`` (``_Sd``, ``Phi``, ``JPhi``, ``Bm``, ``BmJ``) in single precision, made once per

@@ -374,3 +374,50 @@ def test_a_window_steps_like_the_whole_registration():
     assert abs(e1 - e2) < 1e-12
     with pytest.raises(ValueError, match="tsel"):
         reg.window(tv[:10], tv)
+
+
+def test_pairs_are_the_brute_force_nearest_within_the_distance_and_normal_tests():
+    """The closest-point pairs (searches bounded by the pair distance) are, in order, those of an exhaustive
+    search: each target point's nearest template vertex, then each sampled template vertex's nearest target
+    point, kept where nearer than ``max_dist`` and facing alike."""
+    from scipy.spatial.distance import cdist
+
+    tpl = load_template()
+    rng = np.random.default_rng(3)
+    T = tpl.vertices[rng.choice(tpl.n_vertices, 700, replace=False)] + rng.normal(scale=0.02, size=(700, 3))
+    Tn = rng.normal(size=(700, 3))
+    Tn /= np.linalg.norm(Tn, axis=1, keepdims=True)
+    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, T, Tn, max_points=500, seed=1)
+    P, _, _ = reg.posed(np.tile(np.eye(3), (tpl.skeleton.n_bones, 1, 1)), np.zeros(3))
+    Pn = reg.vertex_normals(P, tpl.faces)
+    for max_dist, cos_min in ((0.03, 0.2), (0.01, -1.0), (np.inf, -1.0)):
+        vi, tp, nn = reg.pairs(P, Pn, max_dist, cos_min)
+        D1 = cdist(reg.T, P[: reg.ns])
+        i1 = D1.argmin(1)
+        ok1 = (D1[np.arange(len(i1)), i1] < max_dist) & (np.sum(Pn[i1] * reg.Tn, 1) > cos_min)
+        D2 = cdist(P[reg.tsel], reg.T)
+        j2 = D2.argmin(1)
+        ok2 = (D2[np.arange(len(j2)), j2] < max_dist) & (np.sum(Pn[reg.tsel] * reg.Tn[j2], 1) > cos_min)
+        assert 0 < ok1.sum() and 0 < ok2.sum()
+        np.testing.assert_array_equal(vi, np.concatenate([i1[ok1], reg.tsel[ok2]]))
+        np.testing.assert_array_equal(tp, np.concatenate([reg.T[ok1], reg.T[j2[ok2]]]))
+        np.testing.assert_array_equal(nn, np.concatenate([reg.Tn[ok1], reg.Tn[j2[ok2]]]))
+
+
+def test_the_steps_solve_is_scipys_cholesky_and_fails_the_same_way():
+    """The normal equations' solve: LAPACK's Cholesky routines called directly give SciPy's cho_solve to the
+    bit; a matrix that is not positive definite raises LinAlgError (a step then returns an infinite rms), a
+    non-finite one ValueError."""
+    import pytest
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+    from o3dskin.fitting import _cho_solve
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 120))
+    A, b = X.T @ X + 1e-3 * np.eye(120), rng.normal(size=120)
+    np.testing.assert_array_equal(_cho_solve(A, b), cho_solve(cho_factor(A), b))
+    with pytest.raises(LinAlgError):
+        _cho_solve(-A, b)
+    with pytest.raises(ValueError, match="infs or NaNs"):
+        _cho_solve(np.where(np.eye(120) > 0, np.nan, A), b)
