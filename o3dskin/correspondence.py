@@ -548,6 +548,8 @@ _LAM_POSE_FINAL = 3e-5
 _POST = ((0.03, 0.5, True), (0.02, 0.6, True), (0.02, 0.6, True)) + ((0.015, 0.6, True),) * 3 \
     + ((0.015, 0.6, False),) * 4
 _LAM_POSE_POST = 1e-6
+# the screening's quick registration of every labelling (few points): the full registration's first steps
+_SCREEN_STEPS = ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4))
 _REG_POINTS = 2000  # target (and template) points sampled for the hypotheses' registration ...
 _REFINE_POINTS = 3000  # ... and for the final refinement
 _CLEAR_WIN = 0.7  # screening score ratio below which the best labelling is registered alone
@@ -1586,22 +1588,24 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         screen.c[:] = 0.0
         screen.scale = c["scale"]
         Rw, trans = c["Rw"], c["trans"]
-        for max_d, cmin in ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4)):
+        for max_d, cmin in _SCREEN_STEPS:
             Rw, trans, _ = screen.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
                                        anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
         energy = _pose_energy(skel, Rw)
-        # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too)
-        return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy
+        # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too); the
+        # fit itself is kept: a second opinion's registration continues it (below)
+        return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy, (Rw, trans, screen.c.copy(),
+                                                                               screen.scale)
 
     scores = fork_map(screen_one, cands, _WORKERS)
     info["t_screen"] = time.perf_counter() - t0
-    for c, (energy, sc) in zip(cands, scores):
-        c["energy"], c["screen"] = energy, sc
+    for c, (energy, sc, fit_s) in zip(cands, scores):
+        c["energy"], c["screen"], c["screened"] = energy, sc, fit_s
         info[f"hypothesis_{c['h']}_screen"] = c["screen"]
         info[f"hypothesis_{c['h']}_energy"] = c["energy"]
     cands.sort(key=lambda c: c["screen"])
     best = None
-    schedule = ((0.1, 0.0), (0.06, 0.2), (0.04, 0.4), (0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
+    schedule = _SCREEN_STEPS + ((0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
     n_full = max(1, n_registrations)
     if len(cands) > 1 and cands[0]["screen"] < _CLEAR_WIN * cands[1]["screen"]:
         n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
@@ -1647,6 +1651,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     done = fork_map(_call, [partial(full_result, x) for x in cands[:n_full]]
                     + [partial(facing_fit, x) for x in ([cands[0]] + early if early else [])], _WORKERS, fork=False)
     fulls, early_fits = done[:n_full], done[n_full:]
+    for c, f in zip(cands, fulls):
+        c["registered"] = f  # (a second opinion on it takes this registration as it is)
     info["t_full"] = time.perf_counter() - t0
     for j, (c, (Rw, trans, res, shape_j, scale_j)) in enumerate(zip(cands, fulls)):
         info[f"hypothesis_{c['h']}_residual"] = res
@@ -1748,20 +1754,38 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         looks += [k for k in x.get("kept") or () if all(k is not y for y in looks)]
     looks = looks[:_HAND_LOOKS]
 
+    def registered(x):
+        """Labelling ``x`` registered in full: (its copy of ``reg``, Rw, trans). The full registration made of it
+        already, if any; else one continuing its screening fit (:func:`screen_one`: the schedule's first three
+        steps, made there on fewer points) with the schedule's other steps; else the whole schedule."""
+        r2 = reg.copy()
+        if x.get("registered") is not None:
+            R2, t2, _, shape_x, scale_x = x["registered"]
+            r2.c[:] = shape_x
+            r2.scale = scale_x
+            return r2, R2, t2
+        if x.get("screened") is None:
+            return (r2, *full_fit(x, r2))
+        R2, t2, shape_x, scale_x = x["screened"]
+        r2.c[:] = shape_x
+        r2.scale = scale_x
+        for max_d, cmin in schedule[len(_SCREEN_STEPS):]:
+            R2, t2, _ = r2.step(R2, t2, max_d, cmin, solve_shape=True, lam_shape=1e-3, anchors=(x["ids"], x["tgt"]),
+                                anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+        return r2, R2, t2
+
     def look(x, q_ref=None):
-        """Labelling ``x`` registered in full on a copy of ``reg``, with how well it explains the look sample; and
+        """Labelling ``x`` registered in full (:func:`registered`), with how well it explains the look sample; and
         refined at once (:func:`finish`) if it explains it better than ``q_ref`` (it may be the one chosen: in the
         same process, while the other looks run). Returns (registration state, Rw, trans, q, refined or None)."""
-        r2 = reg.copy()
-        R2, t2 = full_fit(x, r2)
+        r2, R2, t2 = registered(x)
         q = float(explained(r2.posed(R2, t2)[0][:nv], look_idx)[0].mean())
         f2 = finish(r2, R2, t2, r2.c.copy(), r2.scale) if q_ref is not None and q > q_ref else None
         return r2.state(), R2, t2, q, f2
 
     def refined(x):
-        """Labelling ``x`` registered in full and refined (:func:`finish`)."""
-        r2 = reg.copy()
-        R2, t2 = full_fit(x, r2)
+        """Labelling ``x`` registered in full (:func:`registered`) and refined (:func:`finish`)."""
+        r2, R2, t2 = registered(x)
         return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
     def refined_look(lk):

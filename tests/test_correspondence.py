@@ -466,6 +466,45 @@ def test_second_opinion_keeps_the_best_explained(tpl, monkeypatch):
     assert _err(quick, tpl.vertices[sh.index_map]).mean() < 0.02
 
 
+def test_second_opinions_continue_the_registrations_made_already(tpl, monkeypatch):
+    """A second opinion's registration is not started over: a labelling registered in full already (the
+    runner-up) is taken as it is, any other continues its screening fit, whose steps are the full schedule's
+    first ones — so no labelling is registered twice, and each second opinion gets only the schedule's last
+    steps on the registration sample."""
+    import o3dskin.correspondence as corr_mod
+    from o3dskin.fitting import LBSRegistration
+
+    rng = np.random.default_rng(4)
+    poses = PoseSampler(tpl.skeleton).sample(rng, "relaxed")
+    P = tpl.pose(poses, [0.1, 0.0, 0.2]).astype(np.float64)
+    sh = clean(as_shape(P, tpl.faces))
+    monkeypatch.setenv("O3DSKIN_FORK", "0")  # (every step in this process, where it is counted)
+    monkeypatch.setattr(corr_mod, "_SECOND_OPINION_BELOW", 1.01)  # (forced doubtful)
+    monkeypatch.setattr(corr_mod, "_OPINION_ROUNDS", 1)
+    monkeypatch.setattr(corr_mod, "_CLEAR_WIN", 0.0)  # (the runner-up registered in full too)
+    steps: dict = {}
+    step = LBSRegistration.step
+
+    def counted(self, Rw, trans, *args, anchors=None, **kw):
+        if anchors is not None and len(self.T) == corr_mod._REG_POINTS:  # (the registration sample's)
+            steps[id(anchors[0])] = steps.get(id(anchors[0]), 0) + 1
+        return step(self, Rw, trans, *args, anchors=anchors, **kw)
+
+    monkeypatch.setattr(LBSRegistration, "step", counted)
+    cor = correspond(tpl, sh, shared_topology=False)
+    n_full = cor.info["full_registrations"]
+    so = cor.info["second_opinion"]
+    n_alt = (len(so) - 1) // 2
+    full, rest = len(corr_mod._SCREEN_STEPS) + 4, 4  # (the schedule: the screening's steps, then four)
+    assert n_full == 2 and n_alt == 3
+    counts = sorted(steps.values())
+    assert set(counts) <= {rest, full}, counts  # (none registered twice)
+    # the labellings registered in full (the best screened two; the hand looks'; a facing relative's) and the
+    # second opinions not among them
+    assert counts.count(rest) >= n_alt - (n_full - 1) and counts.count(full) >= n_full, counts
+    assert _err(cor, tpl.vertices[sh.index_map]).mean() < 0.02
+
+
 def test_feet_together_mapped_from_head_and_hands(tpl):
     """A remeshed walk frame with the feet together: one extremity for both feet, so every labelling of five tips
     takes some other point for a foot (it came out facing backwards, 36 cm off, before the second opinion turned
