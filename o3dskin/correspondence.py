@@ -1723,9 +1723,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     compare = np.sort(np.random.default_rng(seed + 7).choice(n, _COMPARE_POINTS, replace=False)) if subset \
         else slice(None)
 
-    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True, threads=1):
+    def finish(r0, Rw, trans, shape_c, scale, steps=_REFINE, lam_pose=_LAM_POSE_FINAL, resample=True, threads=1,
+               embed=True):
         """---- 4. refinement (on a denser sample, unless ``resample`` is off; each step on ``threads``) and
-        embedding of the target (its ``compare`` points) on the template's surface."""
+        embedding of the target (its ``compare`` points; ``embed=False``: none, ``conf``, ``tri``, ``bary`` None)
+        on the template's surface."""
         dense = resample and refine and _REFINE_POINTS != _REG_POINTS
         r = r0.resampled(_REFINE_POINTS, seed + 3) if dense else r0.copy()
         r.c[:] = shape_c
@@ -1738,7 +1740,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                         morph_prior=_MORPH_PRIOR, both_ways=both_ways, threads=threads)
         posed_all, _, G = r.posed(Rw, trans)
         posed = posed_all[:nv]
-        conf, tri, bary = explained(posed, compare)
+        if embed:
+            conf, tri, bary = explained(posed, compare)
+        else:  # (its surface's search structure all the same, for the questions asked of it later)
+            from .synth import ClosestOnMesh
+
+            conf = tri = bary = None
+            last_surface[0] = (posed, ClosestOnMesh(posed, Fm))
         return dict(Rw=Rw, trans=trans, rms=rms, posed=posed, joints=r.scale * G[:, :3, 3], tri=tri, bary=bary,
                     conf=conf, rest=r.rest_vertices().copy(), scale=r.scale, state=r.state())
 
@@ -1924,8 +1932,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # with the template only
         chosen = reg.with_state(fin["state"])
         # (nothing runs beside it: each step on both cores)
+        # (a large target's sample embedded here would be embedded again in full below)
         fin = finish(chosen, fin["Rw"], fin["trans"], chosen.c, chosen.scale, steps=_POST, lam_pose=_LAM_POSE_POST,
-                     resample=False, threads=_WORKERS)
+                     resample=False, threads=_WORKERS, embed=not subset)
     info["t_post"] = time.perf_counter() - t0
     moved = ()
     if refine and hand_search and _ARM_SEARCH:
