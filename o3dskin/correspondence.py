@@ -567,6 +567,7 @@ _MORPH_PRIOR = 1e-7
 _FACING_POINTS = 1000
 _FACING_KINDS = ("mirror", "feet", "hands")
 _FACING_MARGIN = 0.05
+_FACING_BESIDE = True  # the facing tests beside the full registrations where they cost no extra fit (tests: off)
 # a chosen labelling whose refined registration explains the target doubtfully (mean confidence) is compared with
 # a few others (the runner-up, the facing test's relatives): the best explained target wins
 _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
@@ -1646,11 +1647,19 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                   anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
         return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
 
-    # the best few at once (two cores); a single one is the choice already, and its facing test runs beside it
-    early = _relatives(cands[0], cands, _FACING_KINDS) if n_full == 1 else []
+    # the best few at once (two cores), their facing tests beside them: whichever wins, its facing test (itself and
+    # its relatives) is among theirs — a single one is the choice already; of two, most often each is the other's
+    # relative, the tests of both the same few fits (when they are not, the winner's test follows them)
+    family = {id(x): _relatives(x, cands, _FACING_KINDS) for x in cands[:n_full]}
+    early: list = []
+    for x in cands[:n_full]:
+        early += [y for y in ([x] + family[id(x)] if family[id(x)] else []) if all(y is not z for z in early)]
+    if not _FACING_BESIDE or any(len(early) != ((1 + len(family[id(x)])) if family[id(x)] else 0)
+                                 for x in cands[:n_full]):
+        early = []  # (a fit that could be wasted: one of them has another test, or none)
     done = fork_map(_call, [partial(full_result, x) for x in cands[:n_full]]
-                    + [partial(facing_fit, x) for x in ([cands[0]] + early if early else [])], _WORKERS, fork=False)
-    fulls, early_fits = done[:n_full], done[n_full:]
+                    + [partial(facing_fit, x) for x in early], _WORKERS, fork=False)
+    fulls, early_fits = done[:n_full], {id(y): f for y, f in zip(early, done[n_full:])}
     for c, f in zip(cands, fulls):
         c["registered"] = f  # (a second opinion on it takes this registration as it is)
     info["t_full"] = time.perf_counter() - t0
@@ -1664,9 +1673,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if progress:
             progress(len(hyps) + j + 1, len(hyps) + n_full)
     res, c, Rw, trans, shape_c, scale = best
-    rel = early if n_full == 1 else _relatives(c, cands, _FACING_KINDS)  # (one full registration: c is cands[0])
+    rel = family[id(c)]
+    info["facing_ahead"] = len(early)
     if rel:  # (a template without a shape model: pose and scale only)
-        fits = early_fits if early else fork_map(facing_fit, [c] + rel, _WORKERS, fork=False)
+        fits = [early_fits[id(x)] for x in [c] + rel] if early else fork_map(facing_fit, [c] + rel, _WORKERS,
+                                                                               fork=False)
         info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
         k = int(np.argmin(fits[1:])) + 1
         if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:

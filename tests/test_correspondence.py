@@ -505,6 +505,23 @@ def test_second_opinions_continue_the_registrations_made_already(tpl, monkeypatc
     assert _err(cor, tpl.vertices[sh.index_map]).mean() < 0.02
 
 
+def test_the_facing_test_beside_two_full_registrations_is_the_one_after_them(tpl, monkeypatch):
+    """With two labellings registered in full, the facing test (the winner and its relatives, each fitted with a
+    plausible body shape) runs beside those registrations when it is the same few fits whichever wins: the same
+    fits, the same choice and map as when it follows them."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(0).case(11, kind="remeshed", style="walk")
+    sh = clean(as_shape(c.points, c.faces))
+    beside = correspond(tpl, sh, seed=11)
+    assert beside.info["full_registrations"] == 2 and beside.info["facing_ahead"] == 4
+    monkeypatch.setattr(corr_mod, "_FACING_BESIDE", False)
+    after = correspond(tpl, sh, seed=11)
+    assert after.info["facing_ahead"] == 0
+    assert beside.info["facing_test"] == after.info["facing_test"]
+    np.testing.assert_array_equal(beside.template_points, after.template_points)
+
+
 def test_feet_together_mapped_from_head_and_hands(tpl):
     """A remeshed walk frame with the feet together: one extremity for both feet, so every labelling of five tips
     takes some other point for a foot (it came out facing backwards, 36 cm off, before the second opinion turned
