@@ -573,7 +573,10 @@ _FACING_BESIDE = True  # the facing tests beside the full registrations where th
 _SECOND_OPINION_BELOW = 0.75  # mean confidence below which a map is doubtful: its alternatives are looked at ...
 _FULL_OPINION_BELOW = RELIABLE_CONFIDENCE  # ... and below which they are all refined in full
 _SECOND_OPINIONS = 3
-_LOOKS_AHEAD = 2  # second opinions registered beside the choice's refinement (stopped if the map is not doubtful)
+_LOOKS_AHEAD = 2  # second opinions registered beside the choice's refinement (stopped if the map is not doubtful) ...
+# ... when the choice, not yet refined, explains the look sample less than this (refined, it explained the target
+# from ~0.05 less to ~0.15 more on the benchmarks' targets)
+_AHEAD_BELOW = _SECOND_OPINION_BELOW + 0.05
 _OPINION_ROUNDS = 2  # rounds of second opinions while the map stays doubtful
 # an alternative replaces the choice only where it explains the target better by this much (mean confidence): a
 # jointed mannequin's fighting stance took a crossed-legs labelling on 0.4997 against 0.4964
@@ -1863,8 +1866,15 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
     else:
         # the first second opinions' registrations start at once in a forked process, on the core the
-        # refinement leaves idle; they are stopped if the map is not doubtful
-        spec = ahead(alternatives(c)[:_LOOKS_AHEAD])
+        # refinement leaves idle, where the map may turn out doubtful: the choice, before its refinement, explains
+        # the look sample less than _AHEAD_BELOW; they are stopped if the map is not doubtful. Else the refinement
+        # runs alone, undisturbed (the looks, if needed after all, follow it: the same looks)
+        r1 = reg.copy()
+        r1.c[:] = shape_c
+        r1.scale = scale
+        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
+        info["choice_look"] = round(q0, 4)
+        spec = ahead(alternatives(c)[:_LOOKS_AHEAD]) if q0 < _AHEAD_BELOW else None
         fin = finish(reg, Rw, trans, shape_c, scale)
     conf0 = float(fin["conf"].mean())
     alts = alternatives(c) if conf0 < _SECOND_OPINION_BELOW else []

@@ -522,6 +522,25 @@ def test_the_facing_test_beside_two_full_registrations_is_the_one_after_them(tpl
     np.testing.assert_array_equal(beside.template_points, after.template_points)
 
 
+def test_second_opinions_looked_at_ahead_or_after_are_the_same(tpl, monkeypatch):
+    """The first second opinions are registered beside the choice's refinement only where the map may turn out
+    doubtful (the choice explains the look sample less than ``_AHEAD_BELOW`` before its refinement); started
+    ahead or after the refinement, they are the same looks, the same choice and map."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(0).case(0, kind="same", style="apose")
+    sh = clean(as_shape(c.points, c.faces))
+    monkeypatch.setattr(corr_mod, "_SECOND_OPINION_BELOW", 1.01)  # (forced doubtful)
+    monkeypatch.setattr(corr_mod, "_OPINION_ROUNDS", 1)
+    runs = []
+    for below in (2.0, 0.0):  # ahead always, never
+        monkeypatch.setattr(corr_mod, "_AHEAD_BELOW", below)
+        runs.append(correspond(tpl, sh, shared_topology=False))
+    assert "hand_looks" not in runs[0].info and 0.5 < runs[0].info["choice_look"] <= 1.0
+    assert runs[0].info["second_opinion"] == runs[1].info["second_opinion"]
+    np.testing.assert_array_equal(runs[0].template_points, runs[1].template_points)
+
+
 def test_feet_together_mapped_from_head_and_hands(tpl):
     """A remeshed walk frame with the feet together: one extremity for both feet, so every labelling of five tips
     takes some other point for a foot (it came out facing backwards, 36 cm off, before the second opinion turned
