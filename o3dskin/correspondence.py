@@ -1586,15 +1586,28 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     # a quick surface registration of every labelling (few points, few steps) ranks them; the best few get
     # the full one
     screen0 = reg.resampled(800, seed + 2)
+    schedule = _SCREEN_STEPS + ((0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
+
+    def full_fit(c, r=None, steps=schedule, start=None):
+        """The registration of labelling ``c`` on ``r`` (default ``reg``) by ``steps`` (default: the full schedule)
+        from its ring fit, ``r``'s shape and scale reset; ``start``: (Rw, trans, shape, scale) of a fit the steps
+        continue instead."""
+        r = reg if r is None else r
+        if start is None:
+            Rw, trans = c["Rw"], c["trans"]
+            r.c[:] = 0.0
+            r.scale = c["scale"]
+        else:
+            Rw, trans, shape_s, r.scale = start
+            r.c[:] = shape_s
+        for max_d, cmin in steps:
+            Rw, trans, _ = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
+                                  anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+        return Rw, trans
 
     def screen_one(c):
         screen = screen0.copy()
-        screen.c[:] = 0.0
-        screen.scale = c["scale"]
-        Rw, trans = c["Rw"], c["trans"]
-        for max_d, cmin in _SCREEN_STEPS:
-            Rw, trans, _ = screen.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                       anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
+        Rw, trans = full_fit(c, screen, _SCREEN_STEPS)
         energy = _pose_energy(skel, Rw)
         # surface fit first; among fits alike, the least contorted pose (crossed legs can fit a surface too); the
         # fit itself is kept: a second opinion's registration continues it (below)
@@ -1609,22 +1622,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         info[f"hypothesis_{c['h']}_energy"] = c["energy"]
     cands.sort(key=lambda c: c["screen"])
     best = None
-    schedule = _SCREEN_STEPS + ((0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
     n_full = max(1, n_registrations)
     if len(cands) > 1 and cands[0]["screen"] < _CLEAR_WIN * cands[1]["screen"]:
         n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
     info["full_registrations"] = n_full
-
-    def full_fit(c, r=None):
-        """The full registration of labelling ``c`` on ``r`` (default ``reg``), whose shape and scale it resets."""
-        r = reg if r is None else r
-        r.c[:] = 0.0
-        r.scale = c["scale"]
-        Rw, trans = c["Rw"], c["trans"]
-        for max_d, cmin in schedule:
-            Rw, trans, _ = r.step(Rw, trans, max_d, cmin, solve_shape=True, lam_shape=1e-3,
-                                  anchors=(c["ids"], c["tgt"]), anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
-        return Rw, trans
 
     def full_result(c):
         """:func:`full_fit` of ``c`` on its own copy of ``reg``: (Rw, trans, residual, shape, scale)."""
@@ -1783,18 +1784,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r2 = reg.copy()
         if x.get("registered") is not None:
             R2, t2, _, shape_x, scale_x = x["registered"]
-            r2.c[:] = shape_x
-            r2.scale = scale_x
-            return r2, R2, t2
+            return r2, *full_fit(x, r2, (), (R2, t2, shape_x, scale_x))
         if x.get("screened") is None:
-            return (r2, *full_fit(x, r2))
-        R2, t2, shape_x, scale_x = x["screened"]
-        r2.c[:] = shape_x
-        r2.scale = scale_x
-        for max_d, cmin in schedule[len(_SCREEN_STEPS):]:
-            R2, t2, _ = r2.step(R2, t2, max_d, cmin, solve_shape=True, lam_shape=1e-3, anchors=(x["ids"], x["tgt"]),
-                                anchor_weight=_ANCHOR_WEIGHT, solve_scale=True)
-        return r2, R2, t2
+            return r2, *full_fit(x, r2)
+        return r2, *full_fit(x, r2, schedule[len(_SCREEN_STEPS):], x["screened"])
 
     def look(x, q_ref=None):
         """Labelling ``x`` registered in full (:func:`registered`), with how well it explains the look sample; and
@@ -1855,11 +1848,14 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return pre
 
     spec = None  # (labellings, their looks in a forked process)
+    # how well the choice, not yet refined, explains the look sample: the yardstick of the hand looks, and where
+    # there are none, whether the second opinions start ahead (below)
+    r1 = reg.copy()
+    r1.c[:] = shape_c
+    r1.scale = scale
+    q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
+    info["choice_look"] = round(q0, 4)
     if looks:
-        r1 = reg.copy()
-        r1.c[:] = shape_c
-        r1.scale = scale
-        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
         done = fork_map(_call, [partial(finish, reg, Rw, trans, shape_c, scale)]
                         + [partial(look, x, q0) for x in looks], _WORKERS, fork=False)
         fin, looked = done[0], done[1:]
@@ -1869,11 +1865,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # refinement leaves idle, where the map may turn out doubtful: the choice, before its refinement, explains
         # the look sample less than _AHEAD_BELOW; they are stopped if the map is not doubtful. Else the refinement
         # runs alone, undisturbed (the looks, if needed after all, follow it: the same looks)
-        r1 = reg.copy()
-        r1.c[:] = shape_c
-        r1.scale = scale
-        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
-        info["choice_look"] = round(q0, 4)
         spec = ahead(alternatives(c)[:_LOOKS_AHEAD]) if q0 < _AHEAD_BELOW else None
         fin = finish(reg, Rw, trans, shape_c, scale)
     conf0 = float(fin["conf"].mean())

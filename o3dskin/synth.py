@@ -152,7 +152,7 @@ class ClosestOnMesh:
 
         from ._lazy import open3d
 
-        o3d = open3d()
+        self._o3d = o3d = open3d()
         self.V, self.F = V, F
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
@@ -161,9 +161,7 @@ class ClosestOnMesh:
 
     def __call__(self, query: np.ndarray):
         """(points, triangle ids, barycentric) of the closest surface point of each query (m, 3)."""
-        from ._lazy import open3d
-        o3d = open3d()
-        q = o3d.core.Tensor(np.asarray(query).astype(np.float32))
+        q = self._o3d.core.Tensor(np.asarray(query).astype(np.float32))
         if not self._ready:
             with self._lock:  # the first query builds the hierarchy: once, whichever thread asks first
                 ans = self._scene.compute_closest_points(q)
