@@ -223,6 +223,11 @@ def _bone_groups(S: np.ndarray, parents: np.ndarray, dense_share: float = 0.3):
 _BLOCK_PAIRS = 500  # pairs from which the normal equations are block-sparse
 
 
+def _unit_rows(v: np.ndarray) -> np.ndarray:
+    """The rows of ``v`` (n, 3) scaled to unit length (zero rows stay zero)."""
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+
+
 def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``cho_solve(cho_factor(A), b)`` for a symmetric positive definite float64 ``A``: the same LAPACK routines
     (``potrf``, ``potrs``) without SciPy's per-call wrapping (~0.15 ms a solve; registrations make hundreds)."""
@@ -459,16 +464,21 @@ class LBSRegistration:
 
     def vertex_normals(self, P: np.ndarray, F: np.ndarray) -> np.ndarray:
         """Area-weighted vertex normals of the posed surface (``F`` must be this registration's faces)."""
+        return _unit_rows(self._normal_sums(P))
+
+    def _normal_sums(self, P: np.ndarray) -> np.ndarray:
+        """:meth:`vertex_normals` not yet of unit length (each row's length is made 1 where it is used)."""
         f0, f1, f2 = self._corners
         p0 = np.take(P, f0, axis=0)  # (np.take: several times faster than fancy indexing here)
         fn = _cross(np.take(P, f1, axis=0) - p0, np.take(P, f2, axis=0) - p0)
-        vn = self._vf @ fn
-        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+        return self._vf @ fn
 
     def pairs(self, P: np.ndarray, Pn: np.ndarray, max_dist: float, cos_min: float, both_ways: bool = True,
-              workers: int = 1):
+              workers: int = 1, unit: bool = True):
         """(template vertex, target point, normal) pairs from both directions; ``both_ways=False``: target ->
-        template only (the first part of the two-way list)."""
+        template only (the first part of the two-way list). ``unit=False``: the rows of ``Pn`` (template normals)
+        are not of unit length yet (:meth:`_normal_sums`): only those of the vertices paired are made so."""
+        un = (lambda x: x) if unit else _unit_rows
         # built every step: the quick build pays (sliding midpoint, larger leaves, not compacted: ~20% less than the
         # default build + query here, the same neighbours)
         tree_P = cKDTree(P[: self.ns], leafsize=32, balanced_tree=False, compact_nodes=False)
@@ -476,22 +486,21 @@ class LBSRegistration:
         d1, i1 = tree_P.query(self.T, distance_upper_bound=max_dist, workers=workers)  # target -> template
         t1 = np.flatnonzero(d1 < max_dist)
         i1 = i1[t1]
-        keep = np.sum(Pn[i1] * self.Tn[t1], 1) > cos_min
+        keep = np.sum(un(Pn[i1]) * self.Tn[t1], 1) > cos_min
         i1, t1 = i1[keep], t1[keep]
         if not both_ways:
             return i1, self.T[t1], self.Tn[t1]
         d2, j2 = self.tree_T.query(P[self.tsel], distance_upper_bound=max_dist, workers=workers)
         v2 = np.flatnonzero(d2 < max_dist)
         j2 = j2[v2]
-        keep = np.sum(Pn[self.tsel[v2]] * self.Tn[j2], 1) > cos_min
+        keep = np.sum(un(Pn[self.tsel[v2]]) * self.Tn[j2], 1) > cos_min
         v2, j2 = v2[keep], j2[keep]
         t = np.concatenate([t1, j2])
         return np.concatenate([i1, self.tsel[v2]]), self.T[t], self.Tn[t]
 
     def residual(self, Rw, trans, max_dist=0.05, cos_min=0.3) -> float:
         P, _, _ = self.posed(Rw, trans)
-        Pn = self.vertex_normals(P, self.F)
-        vi, tp, nn = self.pairs(P, Pn, np.inf, -1.0)
+        vi, tp, nn = self.pairs(P, self._normal_sums(P), np.inf, -1.0, unit=False)
         d = np.abs(np.sum((P[vi] - tp) * nn, 1))
         return float(np.sqrt(np.mean(np.minimum(d, max_dist) ** 2)))
 
@@ -529,8 +538,8 @@ class LBSRegistration:
                     np.tile(1.0 / (1.0 + (d3 / scale) ** 2) ** 2, 3))
 
         if pairs is None:
-            Pn = self.vertex_normals(P, self.F)
-            vi, tp, nn = self.pairs(P, Pn, max_dist, cos_min, both_ways, threads)
+            # (the template's normals made of unit length only where a pair asks: ~2x fewer rows)
+            vi, tp, nn = self.pairs(P, self._normal_sums(P), max_dist, cos_min, both_ways, threads, unit=False)
             rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
             if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
                 av0 = np.asarray(anchors[0])

@@ -155,6 +155,28 @@ def test_pairs_one_way_are_the_target_side_of_both_ways():
     np.testing.assert_array_equal(n1, n2[: len(n1)])
 
 
+def test_pairs_from_normal_sums_are_those_from_unit_normals():
+    """The steps hand :meth:`pairs` the posed normals not yet of unit length (only the paired rows are made so):
+    the same pairs, to the bit, as from the unit normals, for a normal test that rejects pairs."""
+    tpl, reg, _, _ = _setup(False)
+    rng = np.random.default_rng(3)
+    from o3dskin.skeleton import axis_angle_to_matrix
+    from o3dskin.fitting import world_from_relative
+
+    Rw = world_from_relative(tpl.skeleton.parents, axis_angle_to_matrix(rng.normal(0, 0.15, (tpl.skeleton.n_bones, 3))))
+    P, _, _ = reg.posed(Rw, np.zeros(3))
+    sums = reg._normal_sums(P)
+    assert not np.allclose(np.linalg.norm(sums, axis=1), 1.0)
+    for cos_min in (0.0, 0.6):
+        a = reg.pairs(P, reg.vertex_normals(P, tpl.faces), 0.03, cos_min)
+        b = reg.pairs(P, sums, 0.03, cos_min, unit=False)
+        assert 0 < len(a[0]) < len(reg.T) + len(reg.tsel)  # (some pairs rejected)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    Rw2, t2, rms = reg.copy().step(Rw, np.zeros(3), 0.03, 0.6)
+    assert np.isfinite(rms)
+
+
 def test_one_way_steps_leave_a_part_without_data_where_it_is():
     """A target that is the template with its left hand cut off (a hole in a scan, a hand fused with the body),
     registered from the truth: two-way pairs pull the hand's vertices to the nearest target points (the forearm's
