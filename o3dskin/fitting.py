@@ -477,7 +477,7 @@ class LBSRegistration:
               workers: int = 1, unit: bool = True):
         """(template vertex, target point, normal) pairs from both directions; ``both_ways=False``: target ->
         template only (the first part of the two-way list). ``unit=False``: the rows of ``Pn`` (template normals)
-        are not of unit length yet (:meth:`_normal_sums`): only those of the vertices paired are made so."""
+        are not of unit length yet (sums of the faces' normals): only those of the vertices paired are made so."""
         un = (lambda x: x) if unit else _unit_rows
         # built every step: the quick build pays (sliding midpoint, larger leaves, not compacted: ~20% less than the
         # default build + query here, the same neighbours)
