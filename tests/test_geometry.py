@@ -373,6 +373,24 @@ def test_coherent_queries_answer_like_the_tree():
         assert np.array_equal(d0, d1) and np.array_equal(i0, i1)
 
 
+def test_self_queries_in_the_trees_order_answer_like_the_tree():
+    """Every point's nearest neighbours asked in the tree's leaf order: the same distances and indices as
+    asked in the points' own order (and ``_knn`` leaves each point itself out)."""
+    from scipy.spatial import cKDTree
+
+    from o3dskin.geometry import _knn, _query_self
+
+    pts = sphere_cloud(20_000, seed=4)
+    tree = cKDTree(pts)
+    assert not np.array_equal(tree.indices, np.arange(len(pts)))  # (another order)
+    for k in (1, 11):
+        d0, i0 = tree.query(pts, k=k)
+        d1, i1 = _query_self(tree, k)
+        assert np.array_equal(d0, d1) and np.array_equal(i0, i1)
+    d, i = _knn(pts, 6)
+    assert i.shape == (len(pts), 6) and not np.any(i == np.arange(len(pts))[:, None]) and np.all(d > 0)
+
+
 def test_point_cloud_duplicates_merged_even_in_a_big_cluster():
     """A cloud's duplicates come from its nearest-neighbour search (itself and 16 more); a point repeated more
     often than that sends the merge to the full radius search."""
