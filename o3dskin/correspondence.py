@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 from ._parallel import call as _call
 from ._parallel import fork_call, fork_map
 from .fitting import LBSRegistration
+from .geometry import _query_self
 from .template import Template
 
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
@@ -95,7 +96,7 @@ class SheetGeodesics:
         P = np.asarray(points, float)
         N = np.asarray(normals, float)
         k = int(min(k, len(P) - 1))
-        d, nb = cKDTree(P).query(P, k=k + 1)
+        d, nb = _query_self(cKDTree(P, balanced_tree=False), k + 1)
         i = np.repeat(np.arange(len(P)), k)
         j = nb[:, 1:].ravel()
         w = d[:, 1:].ravel()
@@ -1059,7 +1060,7 @@ def _sample_domain(Ps: np.ndarray, normals: np.ndarray | None):
     # and the head's rings are measured in sqrt(area); the limbs' in their own geodesic lengths)
     # (within ~7% of robust-laplacian's lumped mass in total on the generated clouds, at a tenth of the cost)
     k = 6
-    d, _ = cKDTree(Ps).query(Ps, k=k + 1)
+    d, _ = _query_self(cKDTree(Ps, balanced_tree=False), k + 1)
     return Ps, None, np.pi * d[:, -1] ** 2 / k, geo
 
 

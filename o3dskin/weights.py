@@ -58,6 +58,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .geometry import _query_self
 from .lbs import as_weights, prune_weights
 
 __all__ = ["METHODS", "transfer_weights", "inpaint_weights", "AffineAlignment", "weight_errors",
@@ -328,7 +329,7 @@ def _pca_normals(P: np.ndarray, k: int = 12) -> np.ndarray:
     from .geometry import estimate_point_normals
 
     k = min(k, len(P) - 1)
-    _, nb = cKDTree(P).query(P, k=k + 1, workers=-1)
+    _, nb = _query_self(cKDTree(P, balanced_tree=False), k + 1)
     return estimate_point_normals(P, nb)
 
 
@@ -442,7 +443,7 @@ def _knn_laplacian(points: np.ndarray, k: int = 10, normals: np.ndarray | None =
     """
     n = len(points)
     k = int(min(k, n - 1))
-    d, nb = cKDTree(points).query(points, k=k + 1, workers=-1)
+    d, nb = _query_self(cKDTree(points, balanced_tree=False), k + 1)
     d, nb = d[:, 1:], nb[:, 1:]
     h = float(np.median(d[:, -1])) or 1.0
     w = np.exp(-(d / h) ** 2)
