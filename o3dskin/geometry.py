@@ -1301,17 +1301,27 @@ def _point_cloud_normals(points: np.ndarray, given: np.ndarray | None, estimate:
                 if orientation == "outside" else None
             normals = orient_normals(points, normals, neighbours[:, :_ORIENT_K], evidence=ev)
         else:
+            from concurrent.futures import ThreadPoolExecutor
+
             sub = _voxel_representatives(points, orient_max)
             Q = points[sub]
             tq = cKDTree(Q)
-            ev = outside_evidence(Q, normals[sub], points, voxel=_evidence_voxel(points, neighbours)) \
-                if orientation == "outside" else None
-            sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1], evidence=ev)
-            nb = _query_coherent(tq, points, 4)[1]
-            # each point follows the sub-sample neighbour (of 4) whose tangent plane it lies closest to:
-            # avoids copying the orientation from the opposite side of thin parts
-            off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], sn[nb]))
-            best = nb[np.arange(n), np.argmin(off, axis=1)]
+
+            def follow(Nq):
+                """Each point's sub-sample neighbour (of 4) whose tangent plane it lies closest to (it follows its
+                orientation: not copied from the opposite side of thin parts)."""
+                nb = tq.query(points, k=4, workers=1)[1]
+                off = np.abs(np.einsum("ikj,ikj->ik", points[:, None, :] - Q[nb], Nq[nb]))
+                return nb[np.arange(n), np.argmin(off, axis=1)]
+
+            # (a plane's distance does not depend on its normal's sign: found on another thread while the sample's
+            # normals are oriented, the same neighbours as after)
+            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="o3dskin-orient") as pool:
+                nearest = pool.submit(follow, normals[sub])
+                ev = outside_evidence(Q, normals[sub], points, voxel=_evidence_voxel(points, neighbours)) \
+                    if orientation == "outside" else None
+                sn = orient_normals(Q, normals[sub], _knn(Q, _ORIENT_K, tree=tq)[1], evidence=ev)
+                best = nearest.result()
             sg = np.sign(np.einsum("ij,ij->i", normals, sn[best]))
             sg[sg == 0] = 1.0
             normals *= sg[:, None]
