@@ -829,11 +829,17 @@ def _voxel_representatives(P: np.ndarray, target: int) -> np.ndarray:
     keys, q, lo, h = _voxel_keys(P, target)
     centre = lo + (q + 0.5) * h
     dist = np.einsum("ij,ij->i", P - centre, P - centre)
-    order = np.lexsort((np.arange(len(P)), dist, keys))
-    ks = keys[order]
+    # the points voxel by voxel (each voxel's in index order), then each voxel's first point at its least distance:
+    # the same choice as sorting by (voxel, distance, index), at one sort of the keys alone
+    order = np.argsort(keys, kind="stable")
+    ks, ds = keys[order], dist[order]
     first = np.ones(len(ks), bool)
     first[1:] = ks[1:] != ks[:-1]
-    return np.sort(order[first])
+    group = np.cumsum(first) - 1
+    hit = np.flatnonzero(ds == np.minimum.reduceat(ds, np.flatnonzero(first))[group])
+    lead = np.ones(len(hit), bool)
+    lead[1:] = group[hit[1:]] != group[hit[:-1]]
+    return np.sort(order[hit[lead]])
 
 
 def _voxel_centroids(P: np.ndarray, target: int) -> np.ndarray:

@@ -391,6 +391,24 @@ def test_self_queries_in_the_trees_order_answer_like_the_tree():
     assert i.shape == (len(pts), 6) and not np.any(i == np.arange(len(pts))[:, None]) and np.all(d > 0)
 
 
+def test_voxel_representatives_are_each_voxels_point_nearest_its_centre():
+    """One point per occupied voxel, the one nearest the voxel's centre, the lowest index among equally near
+    ones (a lattice's points tie): the same as sorting by (voxel, distance, index)."""
+    from o3dskin.geometry import _voxel_keys, _voxel_representatives
+
+    rng = np.random.default_rng(8)
+    lattice = np.stack(np.meshgrid(*[np.arange(12.0)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.01
+    for P in (sphere_cloud(20_000, seed=8), np.vstack([lattice, lattice[rng.permutation(len(lattice))[:500]]])):
+        for target in (300, 1000):
+            keys, q, lo, h = _voxel_keys(P, target)
+            dist = np.einsum("ij,ij->i", P - (lo + (q + 0.5) * h), P - (lo + (q + 0.5) * h))
+            order = np.lexsort((np.arange(len(P)), dist, keys))
+            first = np.r_[True, keys[order][1:] != keys[order][:-1]]
+            got = _voxel_representatives(P, target)
+            assert np.array_equal(got, np.sort(order[first]))
+            assert len(got) == len(np.unique(keys)) >= target
+
+
 def test_point_cloud_duplicates_merged_even_in_a_big_cluster():
     """A cloud's duplicates come from its nearest-neighbour search (itself and 16 more); a point repeated more
     often than that sends the merge to the full radius search."""
