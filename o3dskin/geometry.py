@@ -621,9 +621,10 @@ def point_cloud_components(points: np.ndarray, k: int = 10, radius_factor: float
     d, idx = knn[0][:, :k], knn[1][:, :k]
     radius = radius_factor * float(np.median(d[:, -1]))
     keep = d <= radius
-    rows = np.repeat(np.arange(n), k)[keep.ravel()]
-    cols = idx.ravel()[keep.ravel()]
-    A = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    # (the graph made row by row as it is: no coordinate list sorted into rows, no second conversion inside)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(keep.sum(1), out=indptr[1:])
+    A = sp.csr_matrix((np.ones(int(indptr[-1])), idx[keep], indptr), shape=(n, n))
     c, labels = connected_components(A, directed=False)
     return c, labels, radius
 

@@ -409,6 +409,29 @@ def test_voxel_representatives_are_each_voxels_point_nearest_its_centre():
             assert len(got) == len(np.unique(keys)) >= target
 
 
+def test_point_cloud_components_of_islands():
+    """Three spheres apart and a scatter of lone points: each sphere one component, each lone point its own; the
+    labels those of the radius-limited neighbour graph's components (numbered by their first point)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from o3dskin.geometry import _knn, point_cloud_components
+
+    rng = np.random.default_rng(9)
+    P = np.vstack([sphere_cloud(3000, seed=s, radius=0.3, center=(2.0 * s, 0.0, 0.0)) for s in range(3)]
+                  + [rng.uniform(10.0, 20.0, (5, 3))])
+    P = P[rng.permutation(len(P))]
+    count, labels, radius = point_cloud_components(P)
+    assert count == 3 + 5
+    d, i = _knn(P, 10)
+    keep = d <= radius
+    ref = connected_components(sp.coo_matrix((np.ones(keep.sum()), (np.repeat(np.arange(len(P)), 10)[keep.ravel()],
+                                                                   i[keep])), shape=(len(P), len(P))),
+                               directed=False)[1]
+    assert np.array_equal(labels, ref)
+    assert sorted(np.bincount(labels))[-3:] == [3000, 3000, 3000]
+
+
 def test_point_cloud_duplicates_merged_even_in_a_big_cluster():
     """A cloud's duplicates come from its nearest-neighbour search (itself and 16 more); a point repeated more
     often than that sends the merge to the full radius search."""
