@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from ._parallel import call as _call
 from ._parallel import fork_call, fork_map
 from .fitting import LBSRegistration
-from .geometry import _query_self
+from .geometry import _lo_hi, _query_self
 from .template import Template
 
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
@@ -1690,7 +1690,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             Rw, trans = full_fit(c)
             shape_c, scale = reg.c.copy(), reg.scale
     info["t_map"] = time.perf_counter() - t0
-    diag = np.linalg.norm(P.max(0) - P.min(0))
+    p_lo, p_hi = _lo_hi(P)
+    diag = np.linalg.norm(p_hi - p_lo)
     Fm = template.faces
 
     last_surface: list = [None]  # (posed vertices, their ClosestOnMesh): one registered surface asked again
@@ -1710,9 +1711,11 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         else:
             # points around one limb (the hands' refits): only the triangles that can explain them — beyond
             # _EXPLAIN_REACH x diag of every point, a triangle's explanation is below e^-25 — get a search structure
-            lo, hi = Q.min(0) - _EXPLAIN_REACH * diag, Q.max(0) + _EXPLAIN_REACH * diag
+            lo, hi = _lo_hi(Q)
+            lo, hi = lo - _EXPLAIN_REACH * diag, hi + _EXPLAIN_REACH * diag
+            s_lo, s_hi = _lo_hi(posed)
             near = None
-            if np.any(lo > posed.min(0)) or np.any(hi < posed.max(0)):  # (else every triangle can)
+            if np.any(lo > s_lo) or np.any(hi < s_hi):  # (else every triangle can)
                 corners = posed[Fm]
                 near = np.flatnonzero(np.all((corners.max(1) >= lo) & (corners.min(1) <= hi), axis=1))
             if near is not None and len(near) < _EXPLAIN_LOCAL * len(Fm):

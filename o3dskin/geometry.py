@@ -155,7 +155,7 @@ class Shape:
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.points.min(0), self.points.max(0)
+        return _lo_hi(self.points)
 
     @property
     def diagonal(self) -> float:
@@ -632,10 +632,10 @@ def point_cloud_components(points: np.ndarray, k: int = 10, radius_factor: float
 def _coherent_order(points: np.ndarray, cells: int = 200) -> np.ndarray:
     """A permutation that visits ``points`` voxel by voxel (row-major over a grid of ~``cells`` voxels along the
     diagonal): neighbouring queries then walk the same branches of a KD-tree."""
-    lo = points.min(0)
-    h = max(float(np.linalg.norm(points.max(0) - lo)) / cells, 1e-12)
+    lo, hi = _lo_hi(points)
+    h = max(float(np.linalg.norm(hi - lo)) / cells, 1e-12)
     q = np.floor((points - lo) / h).astype(np.int64)
-    dims = q.max(0) + 1
+    dims = _lo_hi(q)[1] + 1
     return np.argsort((q[:, 1] * dims[0] + q[:, 0]) * dims[2] + q[:, 2], kind="stable")
 
 
@@ -748,6 +748,16 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+def _lo_hi(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(X.min(0), X.max(0))`` of an (n, d) array, the same values ~10x quicker for many rows: numpy reduces a
+    C-ordered array's few columns row by row; its transposed copy is reduced column by column."""
+    X = np.asarray(X)
+    if X.ndim != 2 or len(X) < 256:
+        return X.min(0), X.max(0)
+    T = np.ascontiguousarray(X.T)
+    return T.min(1), T.max(1)
+
+
 def units_hint(shape: Any) -> float:
     """Bounding-box height (extent along Y, the up axis) in the shape's units; ~1.5-2 for a human in metres."""
     s = as_shape(shape)
@@ -791,14 +801,14 @@ def _fps_exact(P: np.ndarray, k: int, start: int) -> np.ndarray:
 def _voxel_keys(P: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """A voxel grid with ~>= ``target`` occupied voxels: (each point's voxel key, its integer cell, the grid's
     origin, the voxel size)."""
-    lo = P.min(0)
-    ext = np.maximum(P.max(0) - lo, 1e-12)
+    lo, hi = _lo_hi(P)
+    ext = np.maximum(hi - lo, 1e-12)
     # surfaces: occupied voxels ~ h^-2; start from the box size and refine with the power law
     h = float(np.sqrt((ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2]) * 2.0 / target))
     dims = None
     for _ in range(8):
         q = np.floor((P - lo) / h).astype(np.int64)
-        dims = q.max(0) + 1
+        dims = _lo_hi(q)[1] + 1
         keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
         count = _n_distinct(keys, int(dims[0]) * int(dims[1]) * int(dims[2]))
         if target <= count <= 1.6 * target:
@@ -808,7 +818,7 @@ def _voxel_keys(P: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray, np.
         for _ in range(20):
             h *= 0.8
             q = np.floor((P - lo) / h).astype(np.int64)
-            dims = q.max(0) + 1
+            dims = _lo_hi(q)[1] + 1
             keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
             if _n_distinct(keys, int(dims[0]) * int(dims[1]) * int(dims[2])) >= target:
                 break
@@ -900,7 +910,7 @@ def farthest_point_sample(points: np.ndarray, k: int, seed: int = 0) -> np.ndarr
 # cleaning
 # ----------------------------------------------------------------------------------------------
 def _check_spread(points: np.ndarray, name: str) -> None:
-    lo, hi = points.min(0), points.max(0)
+    lo, hi = _lo_hi(points)
     diag = float(np.linalg.norm(hi - lo))
     if diag == 0.0:
         raise GeometryError(f"{name}: all {len(points)} points are identical (zero extent)")
@@ -946,8 +956,8 @@ def _near_groups(points: np.ndarray, labels: np.ndarray, ncomp: int, tol: float)
     """
     if ncomp <= 1 or len(points) == 0 or tol <= 0:
         return np.zeros(max(ncomp, 1), np.int64)
-    q = np.floor((points - points.min(0)) / tol).astype(np.int64) + 1
-    dims = q.max(0) + 2
+    q = np.floor((points - _lo_hi(points)[0]) / tol).astype(np.int64) + 1
+    dims = _lo_hi(q)[1] + 2
     key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
     lab = labels.astype(np.int64)
     if int(dims[0]) * int(dims[1]) * int(dims[2]) < (1 << 62) // max(ncomp, 1):  # (Python integers: no overflow)
@@ -1137,14 +1147,15 @@ def outside_evidence(points: np.ndarray, normals: np.ndarray, cloud: np.ndarray 
                             f"{Q.shape}, {Nq.shape}, {X.shape}")
     if voxel is None:
         voxel = _evidence_voxel(X)
-    ext = X.max(0) - X.min(0)
+    x_lo, x_hi = _lo_hi(X)
+    ext = x_hi - x_lo
     # (at most ~_PROBE_GRID voxels in the box: a finer grid costs more than it tells)
     h = max(float(voxel), float(np.prod(ext + 1e-12) / _PROBE_GRID) ** (1.0 / 3.0))
     if not np.isfinite(h) or h <= 0:
         return np.zeros(len(Q))
     pad = int(np.ceil(_PROBE_STEPS)) + 3
-    lo = X.min(0) - pad * h
-    dims = np.floor((X.max(0) - lo) / h).astype(np.int64) + pad + 1
+    lo = x_lo - pad * h
+    dims = np.floor((x_hi - lo) / h).astype(np.int64) + pad + 1
     occ = np.zeros(dims, bool)
     cell = np.floor((X - lo) / h).astype(np.int64)
     occ[cell[:, 0], cell[:, 1], cell[:, 2]] = True
@@ -1437,7 +1448,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
         report["scale"] = scale
 
     # -- duplicate vertices ----------------------------------------------------------------------
-    diag = float(np.linalg.norm(P.max(0) - P.min(0)))
+    lo, hi = _lo_hi(P)
+    diag = float(np.linalg.norm(hi - lo))
     rel = 1e-6 if merge_tol is None else float(merge_tol)
     if rel < 0:
         raise ValueError(f"clean: merge_tol must be >= 0, got {merge_tol}")
@@ -1578,7 +1590,8 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
     inv_s[orig] = slot_target[pos]
 
     # -- units -----------------------------------------------------------------------------------
-    ext = Pk.max(0) - Pk.min(0)
+    lo, hi = _lo_hi(Pk)
+    ext = hi - lo
     report["height"] = float(ext[1])
     if check_units and float(ext.max()) > MAX_METRES:
         big_side = float(ext.max())

@@ -432,6 +432,16 @@ def test_point_cloud_components_of_islands():
     assert sorted(np.bincount(labels))[-3:] == [3000, 3000, 3000]
 
 
+def test_lo_hi_are_the_columns_least_and_greatest():
+    from o3dskin.geometry import _lo_hi
+
+    rng = np.random.default_rng(10)
+    for X in (rng.normal(size=(5000, 3)), rng.integers(-9, 9, (3000, 3)), rng.normal(size=(10, 3)),
+              rng.normal(size=(4000, 3))[::2]):
+        lo, hi = _lo_hi(X)
+        assert np.array_equal(lo, X.min(0)) and np.array_equal(hi, X.max(0)) and lo.dtype == X.dtype
+
+
 def test_point_cloud_duplicates_merged_even_in_a_big_cluster():
     """A cloud's duplicates come from its nearest-neighbour search (itself and 16 more); a point repeated more
     often than that sends the merge to the full radius search."""
