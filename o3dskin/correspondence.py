@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from ._parallel import call as _call
 from ._parallel import fork_call, fork_map
 from .fitting import LBSRegistration
-from .geometry import _lo_hi, _query_self
+from .geometry import _lo_hi, _query_self, _rowdot, _rownorm
 from .template import Template
 
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
@@ -1071,7 +1071,7 @@ def _trimmed_centroids(R: sp.csr_matrix, X: np.ndarray, factor: float = 2.0) -> 
     R = sp.csr_matrix(R)
     c = R @ X
     rows = np.repeat(np.arange(R.shape[0]), np.diff(R.indptr))
-    d = np.linalg.norm(X[R.indices] - c[rows], axis=1)
+    d = _rownorm(X[R.indices] - c[rows])
     mean_d = np.bincount(rows, weights=R.data * d, minlength=R.shape[0])
     keep = d <= factor * mean_d[rows] + 1e-12
     w = np.where(keep, R.data, 0.0)
@@ -1463,7 +1463,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         poses, trans = r.fit_pairs(poses, t / s0 - j0 + R @ j0, ids, tgt, scales=(0.3, 0.12, 0.05),
                                    solve_scale=True)
         Rw = world_from_relative(skel.parents, axis_angle_to_matrix(poses))
-        return Rw, trans, r.scale, np.linalg.norm(r.posed(Rw, trans, ids)[0] - tgt, axis=1)
+        return Rw, trans, r.scale, _rownorm(r.posed(Rw, trans, ids)[0] - tgt)
 
     if shared_topology and _shares_triangulation(template, shape):
         # ---- 0. the template's own triangulation (a copy re-posed, re-shaped, moved): vertex i is vertex i
@@ -1727,10 +1727,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         q, tri, bary = surface(Q)
         if faces is not None:
             tri = faces[tri]
-        d = np.linalg.norm(q - Q, axis=1)
+        d = _rownorm(q - Q)
         fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
-        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-        return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(np.sum(fn * nrm[idx], 1), 0.0, 1.0), tri, bary
+        fn /= np.maximum(_rownorm(fn), 1e-12)[:, None]
+        return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(_rowdot(fn, nrm[idx]), 0.0, 1.0), tri, bary
 
     # a large target's looks draw their points from a random sample of it; candidates' confidences are compared on
     # another, smaller one (their means over _COMPARE_POINTS differ from the full ones by ~0.002, less than

@@ -12,7 +12,7 @@ from scipy.linalg import LinAlgError
 from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.spatial import cKDTree
 
-from .geometry import _cross
+from .geometry import _cross, _rowdot, _rownorm
 from .skeleton import Skeleton, axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
 
 
@@ -225,7 +225,7 @@ _BLOCK_PAIRS = 500  # pairs from which the normal equations are block-sparse
 
 def _unit_rows(v: np.ndarray) -> np.ndarray:
     """The rows of ``v`` (n, 3) scaled to unit length (zero rows stay zero)."""
-    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+    return v / np.maximum(_rownorm(v), 1e-12)[:, None]
 
 
 def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -486,14 +486,14 @@ class LBSRegistration:
         d1, i1 = tree_P.query(self.T, distance_upper_bound=max_dist, workers=workers)  # target -> template
         t1 = np.flatnonzero(d1 < max_dist)
         i1 = i1[t1]
-        keep = np.sum(un(Pn[i1]) * self.Tn[t1], 1) > cos_min
+        keep = _rowdot(un(Pn[i1]), self.Tn[t1]) > cos_min
         i1, t1 = i1[keep], t1[keep]
         if not both_ways:
             return i1, self.T[t1], self.Tn[t1]
         d2, j2 = self.tree_T.query(P[self.tsel], distance_upper_bound=max_dist, workers=workers)
         v2 = np.flatnonzero(d2 < max_dist)
         j2 = j2[v2]
-        keep = np.sum(un(Pn[self.tsel[v2]]) * self.Tn[j2], 1) > cos_min
+        keep = _rowdot(un(Pn[self.tsel[v2]]), self.Tn[j2]) > cos_min
         v2, j2 = v2[keep], j2[keep]
         t = np.concatenate([t1, j2])
         return np.concatenate([i1, self.tsel[v2]]), self.T[t], self.Tn[t]
@@ -501,7 +501,7 @@ class LBSRegistration:
     def residual(self, Rw, trans, max_dist=0.05, cos_min=0.3) -> float:
         P, _, _ = self.posed(Rw, trans)
         vi, tp, nn = self.pairs(P, self._normal_sums(P), np.inf, -1.0, unit=False)
-        d = np.abs(np.sum((P[vi] - tp) * nn, 1))
+        d = np.abs(_rowdot(P[vi] - tp, nn))
         return float(np.sqrt(np.mean(np.minimum(d, max_dist) ** 2)))
 
     def step(self, Rw, trans, max_dist, cos_min, lam_pose=1e-3, solve_shape=False, lam_shape=1e-2, pairs=None,
@@ -533,14 +533,14 @@ class LBSRegistration:
 
         def fixed(li, v0, t0, scale):
             m = len(v0)
-            d3 = np.linalg.norm(P[li] - t0, axis=1)  # robust weight from the full 3D distance of each pair
+            d3 = _rownorm(P[li] - t0)  # robust weight from the full 3D distance of each pair
             return (np.tile(li, 3), np.tile(v0, 3), np.tile(t0, (3, 1)), np.repeat(np.eye(3), m, axis=0),
                     np.tile(1.0 / (1.0 + (d3 / scale) ** 2) ** 2, 3))
 
         if pairs is None:
             # (the template's normals made of unit length only where a pair asks: ~2x fewer rows)
             vi, tp, nn = self.pairs(P, self._normal_sums(P), max_dist, cos_min, both_ways, threads, unit=False)
-            rw = 1.0 / (1.0 + (np.sum((P[vi] - tp) * nn, 1) / (max_dist / 3.0)) ** 2)
+            rw = 1.0 / (1.0 + (_rowdot(P[vi] - tp, nn) / (max_dist / 3.0)) ** 2)
             if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
                 av0 = np.asarray(anchors[0])
                 _, av, at, an, aw = fixed(av0, av0, np.asarray(anchors[1], float), anchor_scale)
@@ -554,7 +554,7 @@ class LBSRegistration:
             return Rw, trans, np.inf
         m = len(vi)
         Pv = P[li]
-        r = np.sum((Pv - tp) * nn, 1)
+        r = _rowdot(Pv - tp, nn)
         B = self.skel.n_bones
         s = self.scale
         heads = s * G[:, :3, 3]
@@ -698,7 +698,7 @@ class LBSRegistration:
                     Jm[rows] += jm
             cols.append(Jm)
         if solve_scale:
-            cols.append((sw * np.sum(Pv * nn, 1) / s)[:, None])
+            cols.append((sw * _rowdot(Pv, nn) / s)[:, None])
         Jd = np.hstack(cols)  # the dense columns, each row times its pair's sqrt weight
         rs = r * sw
         if not groups:

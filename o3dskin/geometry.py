@@ -748,6 +748,17 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.sum(a * b, 1)`` of two (n, 3) arrays: the same values (the three products summed in the same order),
+    ~5x quicker (numpy reduces each row's three columns in a loop of its own)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def _rownorm(a: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(a, axis=1)`` of an (n, 3) array: the same values, ~5x quicker."""
+    return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2])
+
+
 def _lo_hi(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(X.min(0), X.max(0))`` of an (n, d) array, the same values ~10x quicker for many rows: numpy reduces a
     C-ordered array's few columns row by row; its transposed copy is reduced column by column."""

@@ -432,6 +432,18 @@ def test_point_cloud_components_of_islands():
     assert sorted(np.bincount(labels))[-3:] == [3000, 3000, 3000]
 
 
+def test_row_dots_and_norms_are_numpys_to_the_bit():
+    from o3dskin.geometry import _rowdot, _rownorm
+
+    rng = np.random.default_rng(11)
+    for dt in (np.float64, np.float32):
+        a, b = rng.normal(size=(7000, 3)).astype(dt), rng.normal(size=(7000, 3)).astype(dt) * 1e-3
+        assert np.array_equal(_rowdot(a, b), np.sum(a * b, 1)) and _rowdot(a, b).dtype == dt
+        assert np.array_equal(_rownorm(a), np.linalg.norm(a, axis=1)) and _rownorm(b).dtype == dt
+        x, y = a[::3][:2000], b[2::3][:2000]
+        assert np.array_equal(_rowdot(x, y), np.sum(x * y, 1))  # (strided rows)
+
+
 def test_lo_hi_are_the_columns_least_and_greatest():
     from o3dskin.geometry import _lo_hi
 
