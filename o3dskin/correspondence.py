@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from ._parallel import call as _call
 from ._parallel import fork_call, fork_map
 from .fitting import LBSRegistration
-from .geometry import _lo_hi, _query_self, _rowdot, _rownorm
+from .geometry import _cross, _lo_hi, _query_self, _rowdot, _rownorm
 from .template import Template
 
 TIP_ROLES = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
@@ -736,7 +736,7 @@ def _refit_hands(fin, base, P, nrm, skel, weights, explained, info, seed):
         if len(tv) < 20:  # a rig without a skinned hand there
             continue
         wrist = joints[hb]
-        dist = np.linalg.norm(P - wrist, axis=1)
+        dist = _rownorm(P - wrist)
         reach = float(np.max(np.linalg.norm(posed[tv] - wrist, axis=1)))
         local = np.flatnonzero(dist < _HAND_RADIUS * reach)
         if len(local) < 50:
@@ -1728,7 +1728,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         if faces is not None:
             tri = faces[tri]
         d = _rownorm(q - Q)
-        fn = np.cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
+        fn = _cross(posed[Fm[tri, 1]] - posed[Fm[tri, 0]], posed[Fm[tri, 2]] - posed[Fm[tri, 0]])
         fn /= np.maximum(_rownorm(fn), 1e-12)[:, None]
         return np.exp(-(d / (0.02 * diag)) ** 2) * np.clip(_rowdot(fn, nrm[idx]), 0.0, 1.0), tri, bary
 

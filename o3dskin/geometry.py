@@ -534,9 +534,9 @@ def as_shape(obj: Any, faces: Any = None, *, name: str | None = None) -> Shape:
 def face_normals(points: np.ndarray, faces: np.ndarray, normalize: bool = True) -> np.ndarray:
     """(m, 3) face normals (right-hand rule); unnormalised ones have length 2 * area."""
     v = points[faces]
-    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    n = _cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     if normalize:
-        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        ln = _rownorm(n)[:, None]
         n = n / np.where(ln > 0, ln, 1.0)
     return n
 
@@ -579,7 +579,7 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     idx = faces.ravel()
     w = np.repeat(fn, 3, axis=0)
     out = np.stack([np.bincount(idx, weights=w[:, j], minlength=len(points)) for j in range(3)], axis=1)
-    ln = np.linalg.norm(out, axis=1, keepdims=True)
+    ln = _rownorm(out)[:, None]
     return out / np.where(ln > 0, ln, 1.0)
 
 
@@ -1040,7 +1040,7 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     ok = i != j
     i, j = i[ok], j[ok]
     e = P[j] - P[i]
-    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
+    e /= np.maximum(_rownorm(e), 1e-300)[:, None]
     ni, nj = N[i], N[j]
     w = (1.0 - np.abs(np.einsum("ij,ij->i", ni, nj))
          + 0.5 * off_plane * (np.abs(np.einsum("ij,ij->i", ni, e)) + np.abs(np.einsum("ij,ij->i", nj, e))))
@@ -1199,7 +1199,7 @@ def _evidence_voxel(points: np.ndarray, neighbours: np.ndarray | None = None) ->
         return _PROBE_VOXEL * median_spacing(points, k=8)
     rows = np.arange(len(points)) if len(points) <= 20_000 else \
         np.random.default_rng(0).choice(len(points), 20_000, replace=False)
-    d8 = np.linalg.norm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows], axis=1)
+    d8 = _rownorm(points[neighbours[rows, min(7, neighbours.shape[1] - 1)]] - points[rows])
     return _PROBE_VOXEL * float(np.median(d8))
 
 

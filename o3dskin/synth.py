@@ -172,7 +172,7 @@ class ClosestOnMesh:
         uv = ans["primitive_uvs"].numpy().astype(np.float64)
         bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
         bary = np.clip(bary, 0, 1)
-        bary /= bary.sum(1, keepdims=True)
+        bary /= (bary[:, 0] + bary[:, 1] + bary[:, 2])[:, None]  # (numpy's row sums, ~5x quicker)
         pts = np.einsum("nk,nkd->nd", bary, self.V[self.F[tri]])
         return pts, tri, bary
 

@@ -433,7 +433,7 @@ def test_point_cloud_components_of_islands():
 
 
 def test_row_dots_and_norms_are_numpys_to_the_bit():
-    from o3dskin.geometry import _rowdot, _rownorm
+    from o3dskin.geometry import _cross, _rowdot, _rownorm
 
     rng = np.random.default_rng(11)
     for dt in (np.float64, np.float32):
@@ -442,6 +442,7 @@ def test_row_dots_and_norms_are_numpys_to_the_bit():
         assert np.array_equal(_rownorm(a), np.linalg.norm(a, axis=1)) and _rownorm(b).dtype == dt
         x, y = a[::3][:2000], b[2::3][:2000]
         assert np.array_equal(_rowdot(x, y), np.sum(x * y, 1))  # (strided rows)
+        assert np.array_equal(_cross(a, b), np.cross(a, b))
 
 
 def test_lo_hi_are_the_columns_least_and_greatest():
