@@ -458,7 +458,7 @@ class LBSRegistration:
         G[:, 3, 3] = 1.0
         Wr = self.W if rows is None else (self.W[rows] if _Wr is None else _Wr)
         M = (Wr @ A.reshape(-1, 12)).reshape(-1, 3, 4)
-        X = self._rest() if rows is None else self._rest()[rows]
+        X = self._rest() if rows is None else np.take(self._rest(), rows, 0)
         P = self.scale * (np.einsum("nij,nj->ni", M[:, :, :3], X) + M[:, :, 3])
         return P, M, G
 
@@ -486,17 +486,18 @@ class LBSRegistration:
         d1, i1 = tree_P.query(self.T, distance_upper_bound=max_dist, workers=workers)  # target -> template
         t1 = np.flatnonzero(d1 < max_dist)
         i1 = i1[t1]
-        keep = _rowdot(un(Pn[i1]), self.Tn[t1]) > cos_min
+        # (rows gathered by np.take: ~3x quicker than fancy indexing for three columns, the same rows)
+        keep = _rowdot(un(np.take(Pn, i1, 0)), np.take(self.Tn, t1, 0)) > cos_min
         i1, t1 = i1[keep], t1[keep]
         if not both_ways:
-            return i1, self.T[t1], self.Tn[t1]
-        d2, j2 = self.tree_T.query(P[self.tsel], distance_upper_bound=max_dist, workers=workers)
+            return i1, np.take(self.T, t1, 0), np.take(self.Tn, t1, 0)
+        d2, j2 = self.tree_T.query(np.take(P, self.tsel, 0), distance_upper_bound=max_dist, workers=workers)
         v2 = np.flatnonzero(d2 < max_dist)
         j2 = j2[v2]
-        keep = _rowdot(un(Pn[self.tsel[v2]]), self.Tn[j2]) > cos_min
+        keep = _rowdot(un(np.take(Pn, self.tsel[v2], 0)), np.take(self.Tn, j2, 0)) > cos_min
         v2, j2 = v2[keep], j2[keep]
         t = np.concatenate([t1, j2])
-        return np.concatenate([i1, self.tsel[v2]]), self.T[t], self.Tn[t]
+        return np.concatenate([i1, self.tsel[v2]]), np.take(self.T, t, 0), np.take(self.Tn, t, 0)
 
     def residual(self, Rw, trans, max_dist=0.05, cos_min=0.3) -> float:
         P, _, _ = self.posed(Rw, trans)
@@ -533,14 +534,14 @@ class LBSRegistration:
 
         def fixed(li, v0, t0, scale):
             m = len(v0)
-            d3 = _rownorm(P[li] - t0)  # robust weight from the full 3D distance of each pair
+            d3 = _rownorm(np.take(P, li, 0) - t0)  # robust weight from the full 3D distance of each pair
             return (np.tile(li, 3), np.tile(v0, 3), np.tile(t0, (3, 1)), np.repeat(np.eye(3), m, axis=0),
                     np.tile(1.0 / (1.0 + (d3 / scale) ** 2) ** 2, 3))
 
         if pairs is None:
             # (the template's normals made of unit length only where a pair asks: ~2x fewer rows)
             vi, tp, nn = self.pairs(P, self._normal_sums(P), max_dist, cos_min, both_ways, threads, unit=False)
-            rw = 1.0 / (1.0 + (_rowdot(P[vi] - tp, nn) / (max_dist / 3.0)) ** 2)
+            rw = 1.0 / (1.0 + (_rowdot(np.take(P, vi, 0) - tp, nn) / (max_dist / 3.0)) ** 2)
             if anchors is not None and anchor_weight > 0 and len(anchors[0]) and len(vi):
                 av0 = np.asarray(anchors[0])
                 _, av, at, an, aw = fixed(av0, av0, np.asarray(anchors[1], float), anchor_scale)
@@ -553,7 +554,7 @@ class LBSRegistration:
         if len(vi) < 50:
             return Rw, trans, np.inf
         m = len(vi)
-        Pv = P[li]
+        Pv = np.take(P, li, 0)
         r = _rowdot(Pv - tp, nn)
         B = self.skel.n_bones
         s = self.scale
@@ -646,7 +647,8 @@ class LBSRegistration:
             K[0, :, 1], K[0, :, 2] = h[:, 2], -h[:, 1]
             K[1, :, 0], K[1, :, 2] = -h[:, 2], h[:, 0]
             K[2, :, 0], K[2, :, 1] = h[:, 1], -h[:, 0]
-            n_r, c_r, S_r = (nn, cxn, Sw) if rows is None else (nn[rows], cxn[rows], Sw[rows])
+            n_r, c_r, S_r = (nn, cxn, Sw) if rows is None else (np.take(nn, rows, 0), np.take(cxn, rows, 0),
+                                                                 np.take(Sw, rows, 0))
             J = (n_r @ K.reshape(3, 3 * nb)).reshape(len(n_r), nb, 3)
             np.subtract(c_r[:, None, :], J, out=J)
             J *= S_r[:, bones, None]
@@ -668,7 +670,7 @@ class LBSRegistration:
 
                 def joint_terms(rows, bones):
                     """(shape, morph) columns' joint terms of ``bones`` on pairs ``rows`` (None: all)."""
-                    n_r, S_r = (nn, Sw) if rows is None else (nn[rows], Sw[rows])
+                    n_r, S_r = (nn, Sw) if rows is None else (np.take(nn, rows, 0), np.take(Sw, rows, 0))
                     nb = len(bones)
                     U = (n_r @ Ku[:, :, bones].reshape(3, 3 * nb)).reshape(len(n_r), 3, nb)
                     U *= S_r[:, None, bones]
@@ -716,7 +718,7 @@ class LBSRegistration:
         A[nd:, nd:] = 0.0  # (limbs that move no common point)
         for i, (rows, Jg, _) in enumerate(blocks):
             a0, a1 = ends[i], ends[i + 1]
-            A[a0:a1, :nd] = Jg.T @ Jd[rows]
+            A[a0:a1, :nd] = Jg.T @ np.take(Jd, rows, 0)
             A[:nd, a0:a1] = A[a0:a1, :nd].T
             A[a0:a1, a0:a1] = Jg.T @ Jg
             g[a0:a1] = Jg.T @ rs[rows]
