@@ -1039,9 +1039,9 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     j = nb.ravel()
     ok = i != j
     i, j = i[ok], j[ok]
-    e = P[j] - P[i]
+    e = np.take(P, j, 0) - np.take(P, i, 0)  # (np.take: ~3x quicker than fancy indexing for three columns)
     e /= np.maximum(_rownorm(e), 1e-300)[:, None]
-    ni, nj = N[i], N[j]
+    ni, nj = np.take(N, i, 0), np.take(N, j, 0)
     w = (1.0 - np.abs(np.einsum("ij,ij->i", ni, nj))
          + 0.5 * off_plane * (np.abs(np.einsum("ij,ij->i", ni, e)) + np.abs(np.einsum("ij,ij->i", nj, e))))
     if evidence is not None:
@@ -1219,8 +1219,8 @@ def _outside_of(free: np.ndarray) -> np.ndarray:
     side1 = free[:, :-1] & free[:, 1:]
     a = np.concatenate([run[:-1][side0], run[:, :-1][side1]])
     b = np.concatenate([run[1:][side0], run[:, 1:][side1]])
-    n_parts, part = connected_components(sp.csr_matrix((np.ones(len(a), np.int8), (a, b)), shape=(n, n)),
-                                         directed=False)
+    # (the coordinate list as it is: connected_components makes its own compressed copy, once)
+    n_parts, part = connected_components(sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
     outside = np.zeros(n_parts, bool)
     for ax in range(3):  # the parts with a voxel on the border
         for end in (0, -1):
