@@ -511,11 +511,20 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
     limbs = np.zeros(F.shape[1], bool)
     for r in range(1, 5):
         limbs |= F[r] < _RING_LEVELS[r][-1] + 0.02
+    torso = np.where(limbs, np.inf, fields[0] / units[5])
     sets = [(r, lev, F[r]) for r, levels in enumerate(_RING_LEVELS) for lev in levels]
-    torso = fields[0] / units[5]
-    sets += [(5, lev, np.where(limbs, np.inf, torso)) for lev in _TORSO_LEVELS]
+    sets += [(5, lev, torso) for lev in _TORSO_LEVELS]
+    # each field sorted once: a level's band is then a slice of it (widened by far more than any rounding, the
+    # band's own test on the slice alone), its points in index order: the same points as testing every point
+    ordered: dict = {}
     for r, lev, f in sets:
-        idx = np.flatnonzero(np.abs(f - lev) < band)
+        if r not in ordered:
+            o = np.argsort(f, kind="stable")
+            ordered[r] = (o, f[o])
+        o, fs = ordered[r]
+        a, b = np.searchsorted(fs, (lev - band - 1e-6, lev + band + 1e-6))
+        cand = o[a:b]
+        idx = np.sort(cand[np.abs(f[cand] - lev) < band])
         if len(idx) < 4 or mass[idx].sum() <= 0:
             continue
         rows.append(np.full(len(idx), len(keys)))

@@ -978,3 +978,35 @@ def test_prepare_template_builds_what_the_first_correspondence_uses():
     other = load_template()
     assert np.array_equal(td["tips"], _template_data(other)["tips"])
     assert (R != joint_regressor(other)).nnz == 0
+
+
+def test_geodesic_rings_are_the_points_within_each_levels_band():
+    """Each ring holds the points whose (unit-scaled) distance lies within the band of its level — the torso's
+    only beyond the limbs' rings —, each weighted by its share of the ring's area: the rings found by slicing each
+    sorted field are those of testing every point (infinite distances, unreachable points, in none)."""
+    import scipy.sparse as sp
+
+    from o3dskin.correspondence import _RING_LEVELS, _TORSO_LEVELS, geodesic_rings
+
+    rng = np.random.default_rng(12)
+    n, band = 3000, 0.012
+    for _ in range(5):
+        fields = rng.random((5, n)) * rng.uniform(0.5, 2.0)
+        fields[:, rng.choice(n, 30)] = np.inf
+        mass, units = rng.random(n), rng.uniform(0.8, 1.2, 6)
+        R, keys = geodesic_rings(fields, mass, units, band=band)
+        F = fields / units[:5, None]
+        limbs = np.any([F[r] < _RING_LEVELS[r][-1] + 0.02 for r in range(1, 5)], axis=0)
+        sets = [(r, lev, F[r]) for r in range(5) for lev in _RING_LEVELS[r]]
+        sets += [(5, lev, np.where(limbs, np.inf, fields[0] / units[5])) for lev in _TORSO_LEVELS]
+        ref, ref_keys = [], []
+        for r, lev, f in sets:
+            idx = np.flatnonzero(np.abs(f - lev) < band)
+            if len(idx) >= 4:
+                row = np.zeros(n)
+                row[idx] = mass[idx] / mass[idx].sum()
+                ref.append(row)
+                ref_keys.append((r, round(float(lev), 3)))
+        assert keys == ref_keys
+        np.testing.assert_array_equal(R.toarray(), np.array(ref))
+        assert isinstance(R, sp.csr_matrix) and R.shape == (len(keys), n)
