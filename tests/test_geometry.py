@@ -442,7 +442,9 @@ def test_row_dots_and_norms_are_numpys_to_the_bit():
         assert np.array_equal(_rownorm(a), np.linalg.norm(a, axis=1)) and _rownorm(b).dtype == dt
         x, y = a[::3][:2000], b[2::3][:2000]
         assert np.array_equal(_rowdot(x, y), np.sum(x * y, 1))  # (strided rows)
-        assert np.array_equal(_cross(a, b), np.cross(a, b))
+        assert np.array_equal(_cross(a, b), np.cross(a, b)) and _cross(a, b).dtype == dt
+        A, B = a[:40, None, :], b[None, :7, :]  # (broadcasting)
+        assert np.array_equal(_cross(A, B), np.cross(A, B))
 
 
 def test_lo_hi_are_the_columns_least_and_greatest():
