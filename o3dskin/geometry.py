@@ -703,7 +703,8 @@ def _pca_normals(points: np.ndarray, neighbours: np.ndarray, idx: np.ndarray, ch
     out = np.empty((n, 3))
     for s in range(0, n, chunk):  # chunks bound the (chunk, k, 3) temporary
         r = idx[s:s + chunk]
-        rel = points[neighbours[r]] - points[r, None, :]  # offsets, the point's own is 0
+        # offsets, the point's own is 0 (np.take: ~2x quicker than fancy indexing here, the same rows)
+        rel = np.take(points, neighbours[r], 0) - np.take(points, r, 0)[:, None, :]
         m = rel.shape[1] + 1
         mu = rel.sum(1) / m
         x, y, z = rel[..., 0], rel[..., 1], rel[..., 2]
