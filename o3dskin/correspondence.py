@@ -96,7 +96,7 @@ class SheetGeodesics:
         P = np.asarray(points, float)
         N = np.asarray(normals, float)
         k = int(min(k, len(P) - 1))
-        d, nb = _query_self(cKDTree(P, balanced_tree=False), k + 1)
+        d, nb = _query_self(P, k + 1)
         i = np.repeat(np.arange(len(P)), k)
         j = nb[:, 1:].ravel()
         w = d[:, 1:].ravel()
@@ -1069,7 +1069,7 @@ def _sample_domain(Ps: np.ndarray, normals: np.ndarray | None):
     # and the head's rings are measured in sqrt(area); the limbs' in their own geodesic lengths)
     # (within ~7% of robust-laplacian's lumped mass in total on the generated clouds, at a tenth of the cost)
     k = 6
-    d, _ = _query_self(cKDTree(Ps, balanced_tree=False), k + 1)
+    d, _ = _query_self(Ps, k + 1)
     return Ps, None, np.pi * d[:, -1] ** 2 / k, geo
 
 
@@ -1699,8 +1699,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             Rw, trans = full_fit(c)
             shape_c, scale = reg.c.copy(), reg.scale
     info["t_map"] = time.perf_counter() - t0
-    p_lo, p_hi = _lo_hi(P)
-    diag = np.linalg.norm(p_hi - p_lo)
+    diag = shape.diagonal
     Fm = template.faces
 
     last_surface: list = [None]  # (posed vertices, their ClosestOnMesh): one registered surface asked again

@@ -655,11 +655,12 @@ def _query_coherent(tree: cKDTree, queries: np.ndarray, k: int = 1) -> tuple[np.
     return dd, ii
 
 
-def _query_self(tree: cKDTree, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """``tree.query(tree.data, k, workers=-1)`` (every point's k nearest, itself among them), the same distances
-    and indices, answered in the tree's own leaf order: neighbouring queries walk the same branches, and the order
-    costs no sort (a 58k-point cloud's 17 nearest: ~12% less than in the points' order; ~20% with the sliding
-    midpoint tree of :func:`_knn`)."""
+def _query_self(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``cKDTree(points).query(points, k, workers=-1)`` (every point's k nearest, itself among them), the same
+    distances and indices, answered in the tree's own leaf order: neighbouring queries walk the same branches, and
+    the order costs no sort. ``tree``: one of ``points`` already made (default: a sliding-midpoint tree, whose
+    queries are ~10% quicker; a 58k-point cloud's 17 nearest ~20% less than in the points' order)."""
+    tree = tree if tree is not None else cKDTree(points, balanced_tree=False)
     o = tree.indices
     d, i = tree.query(tree.data[o], k=k, workers=-1)
     dd, ii = np.empty_like(d), np.empty_like(i)
@@ -670,8 +671,7 @@ def _query_self(tree: cKDTree, k: int) -> tuple[np.ndarray, np.ndarray]:
 def _knn(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(distances, indices) (n, k) of the k nearest *other* points (``tree``: one of ``points``)."""
     k = min(k, len(points) - 1)
-    tree = tree if tree is not None else cKDTree(points, balanced_tree=False)  # (its queries ~10% quicker)
-    d, i = _query_self(tree, k + 1)
+    d, i = _query_self(points, k + 1, tree)
     return d[:, 1:], i[:, 1:]
 
 
@@ -1478,7 +1478,7 @@ def clean(shape: Any, *, keep: str = "largest", min_points: int = 100, merge_tol
     # and the tangent planes; a dense cloud's tangent planes come from voxel centroids: 10 more are enough (1M
     # points: ~1.3 s less)
     kq = _NORMAL_K + 1 if len(P) <= _DENSE_NORMALS else 11
-    knn_all = _query_self(cKDTree(P, balanced_tree=False), kq) if not was_mesh and len(P) > kq else None
+    knn_all = _query_self(P, kq) if not was_mesh and len(P) > kq else None
     rep = _merge_duplicates(P, rel * diag, knn_all)
     # `pos` maps every current point to its slot in the working arrays
     uniq = np.flatnonzero(rep == np.arange(len(P)))

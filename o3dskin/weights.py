@@ -329,7 +329,7 @@ def _pca_normals(P: np.ndarray, k: int = 12) -> np.ndarray:
     from .geometry import estimate_point_normals
 
     k = min(k, len(P) - 1)
-    _, nb = _query_self(cKDTree(P, balanced_tree=False), k + 1)
+    _, nb = _query_self(P, k + 1)
     return estimate_point_normals(P, nb)
 
 
@@ -443,7 +443,7 @@ def _knn_laplacian(points: np.ndarray, k: int = 10, normals: np.ndarray | None =
     """
     n = len(points)
     k = int(min(k, n - 1))
-    d, nb = _query_self(cKDTree(points, balanced_tree=False), k + 1)
+    d, nb = _query_self(points, k + 1)
     d, nb = d[:, 1:], nb[:, 1:]
     h = float(np.median(d[:, -1])) or 1.0
     w = np.exp(-(d / h) ** 2)

@@ -385,8 +385,8 @@ def test_self_queries_in_the_trees_order_answer_like_the_tree():
     assert not np.array_equal(tree.indices, np.arange(len(pts)))  # (another order)
     for k in (1, 11):
         d0, i0 = tree.query(pts, k=k)
-        d1, i1 = _query_self(tree, k)
-        assert np.array_equal(d0, d1) and np.array_equal(i0, i1)
+        for d1, i1 in (_query_self(pts, k, tree), _query_self(pts, k)):  # (its own tree: a sliding-midpoint one)
+            assert np.array_equal(d0, d1) and np.array_equal(i0, i1)
     d, i = _knn(pts, 6)
     assert i.shape == (len(pts), 6) and not np.any(i == np.arange(len(pts))[:, None]) and np.all(d > 0)
 
