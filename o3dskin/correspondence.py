@@ -1820,18 +1820,20 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         r2 = reg.with_state(lk[0])
         return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
 
-    def better_look(q_ref, xs, looked, c, fin, key, margin=0.0):
-        """Among the labellings ``xs`` (registered: ``looked``), the one that explains the target sample better
-        than ``q_ref``, refined; it replaces (``c``, ``fin``) if its mean confidence is higher (by ``margin``)."""
+    def better_look(q_ref, xs, looked, c, fin, key, margin=0.0, q_reg=None):
+        """Among the labellings ``xs`` (registered: ``looked``), the one that explains the look sample better
+        than ``q_ref`` (and than ``q_reg``, if given), refined; it replaces (``c``, ``fin``) if its mean
+        confidence is higher (by ``margin``). Returns (``c``, ``fin``, the look of ``c`` as registered, before
+        its refinement: ``q_reg``, or the replacing labelling's)."""
         qs = [lk[3] for lk in looked]
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
-        if qs[j] > q_ref:
+        if qs[j] > q_ref and (q_reg is None or qs[j] > q_reg):
             f2 = looked[j][4] if looked[j][4] is not None else refined_look(looked[j])
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean() + margin:
-                return xs[j], f2
-        return c, fin
+                return xs[j], f2, qs[j]
+        return c, fin, q_reg
 
     def alternatives(c, tried=()):
         """The second opinions of labelling ``c``: the runner-up and the facing test's relatives (the next
@@ -1867,11 +1869,12 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     r1.scale = scale
     q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
     info["choice_look"] = round(q0, 4)
+    q_reg = q0  # (the choice's look as registered, before its refinement)
     if looks:
         done = fork_map(_call, [partial(finish, reg, Rw, trans, shape_c, scale)]
                         + [partial(look, x, q0) for x in looks], _WORKERS, fork=False)
         fin, looked = done[0], done[1:]
-        c, fin = better_look(q0, looks, looked, c, fin, "hand_looks")
+        c, fin, q_reg = better_look(q0, looks, looked, c, fin, "hand_looks", q_reg=q0)
     else:
         # the first second opinions' registrations start at once in a forked process, on the core the
         # refinement leaves idle, where the map may turn out doubtful: the choice, before its refinement, explains
@@ -1883,9 +1886,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     alts = alternatives(c) if conf0 < _SECOND_OPINION_BELOW else []
     pre = taken(spec, alts)  # second opinions already registered (by their rank among the alternatives)
 
-    def opinions(c, fin, alts, pre, key):
+    def opinions(c, fin, q_reg, alts, pre, key):
         """The alternatives ``alts`` (``pre``: those registered already, by rank) against the choice (``c``,
-        ``fin``); returns the better explained."""
+        ``fin``; its look as registered ``q_reg``, None if not known); returns the better explained (as
+        :func:`better_look`)."""
         conf = float(fin["conf"].mean())
         if alts and conf < _FULL_OPINION_BELOW:
             others = fork_map(_call, [partial(refined_look, pre[j]) if j in pre else partial(refined, x)
@@ -1894,23 +1898,26 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             info[key] = [round(v, 4) for v in scores] + [int(x["h"]) for x in alts]
             j = int(np.argmax(scores))
             if j > 0 and scores[j] > scores[0] + _OPINION_MARGIN:
-                c, fin = alts[j - 1], others[j - 1]
+                c, fin, q_reg = alts[j - 1], others[j - 1], None
         elif alts:
             # (not refined on their threads as they finish, as the hand looks are: three alternatives on two
             # threads, often all better than the doubtful choice, would be refined all three where one is kept)
             q_ref = float(explained(fin["posed"], look_idx)[0].mean())
             rest = iter(fork_map(look, [x for j, x in enumerate(alts) if j not in pre], _WORKERS, fork=False))
             looked = [pre[j] if j in pre else next(rest) for j in range(len(alts))]
-            c, fin = better_look(q_ref, alts, looked, c, fin, key, _OPINION_MARGIN)
-        return c, fin
+            c, fin, q_reg = better_look(q_ref, alts, looked, c, fin, key, _OPINION_MARGIN, q_reg)
+        return c, fin, q_reg
 
     if conf0 < _SECOND_OPINION_BELOW:
         # the registered template explains the target poorly (a limb labelled wrong, the body upside down): the
         # runner-up and the facing test's relatives (the next screened labellings where those are fewer: a walk
         # frame with both feet dropped has no relatives, and both its best screened labellings faced backwards)
         # get the same full registration and refinement; the best explained target wins. A doubtful map (not a
-        # bad one): they are registered, and the one that explains the target better than the choice, if any, is
-        # refined and compared. Still doubtful after that: the next few labellings get the same
+        # bad one): they are registered, and the one that explains the look sample better than the choice, if
+        # any, is refined and compared — better than the choice both refined and as it was registered (the
+        # looks compare registrations alike: a refinement can leave the look lower than it found it, 0.77 ->
+        # 0.70 on a 51k action cloud, whose alternative at 0.705 was refined for nothing, 0.64 against 0.72).
+        # Still doubtful after that: the next few labellings get the same
         # The next round's labellings do not depend on this round's choice (every labelling of it is tried
         # by then): their looks start in a forked process while this round registers and refines its own
         tried = {c["h"]}
@@ -1922,7 +1929,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                     break
             tried |= {x["h"] for x in alts}
             spec = ahead(alternatives(c, tried)) if rnd + 1 < _OPINION_ROUNDS else None
-            c, fin = opinions(c, fin, alts, pre, "second_opinion" + (f"_{rnd + 1}" if rnd else ""))
+            c, fin, q_reg = opinions(c, fin, q_reg, alts, pre, "second_opinion" + (f"_{rnd + 1}" if rnd else ""))
         taken(spec, [])
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the

@@ -579,11 +579,27 @@ def test_a_second_opinion_must_explain_the_target_better_by_a_margin(tpl, monkey
     cor = correspond(tpl, sh, seed=11)
     # (the looks' record: the choice's and the alternatives' scores on the look sample, their labellings, then the
     # choice's and the best alternative's mean confidence once refined: the choice's is the one judged)
-    so, so2 = cor.info["second_opinion"], cor.info["second_opinion_2"]
-    assert len(so) == len(so2) == 1 + 3 + 3 + 2
+    so2 = cor.info["second_opinion_2"]
+    assert len(so2) == 1 + 3 + 3 + 2
     assert so2[-1] > so2[-2] + 0.1  # (a far better explained alternative, refused)
-    assert cor.info["judged_confidence"] == pytest.approx(so[-2], abs=1e-4) == so2[-2]
+    assert cor.info["judged_confidence"] == pytest.approx(so2[-2], abs=1e-4)
     assert _err(cor, c.template_points[sh.index_map]).mean() > 0.05  # (8.9 cm)
+
+
+def test_a_second_opinion_is_refined_only_if_it_looks_better_than_the_choice_registered_and_refined(tpl):
+    """The looks compare registrations alike: an alternative is refined only where it explains the look sample
+    better than the choice did both before and after the choice's refinement. A 51k action cloud's refinement
+    left its choice's look lower (0.77 -> 0.70); its runner-up at 0.705 was refined for nothing (0.64 against
+    0.72 once refined) — now it is not, and the map is the same."""
+    c = Generator(0).case(3, kind="cloud", style="action")
+    sh = clean(as_shape(c.points))
+    cor = correspond(tpl, sh, seed=3, shared_topology=False)
+    so = cor.info["second_opinion"]  # (the refined choice's look, the alternatives', their labellings[, refined])
+    looks = so[1:4]
+    assert so[0] < max(looks) < cor.info["choice_look"]  # (better than the refined choice only)
+    assert len(so) == 1 + 3 + 3  # (none refined)
+    assert cor.info["judged_confidence"] == pytest.approx(0.7167, abs=2e-3)  # (the choice kept)
+    assert _err(cor, c.template_points[sh.index_map]).mean() < 0.015
 
 
 def test_dropped_hand_looked_at_again(tpl):
