@@ -75,54 +75,81 @@ def fork_map(fn: Callable, items: Sequence, workers: int = 2, fork: bool = True)
 def _forked(fn: Callable, items: list) -> list:
     """:func:`fork_map`'s fork (BLAS threads are the caller's: :func:`o3dskin.correspondence.correspond` runs on
     one, so the two processes do not fight over the two cores)."""
-    n = len(items)
-    # the work list: a pipe of 2-byte item numbers; each process reads the next (a read of 2 bytes from a pipe is
-    # atomic), so a slow item does not hold up the rest
-    tok_r, tok_w = os.pipe()
-    _write_all(tok_w, b"".join(i.to_bytes(2, "little") for i in range(n)))
-    os.close(tok_w)
+    return _Shared(fn, items).results()
 
-    def next_item():
-        b = os.read(tok_r, 2)
+
+class _Shared:
+    """Items of ``fn`` shared out as they come between a forked child, started at once, and this process from
+    :meth:`results` on: a pipe of 2-byte item numbers, each process reads the next (a read of 2 bytes from a pipe
+    is atomic), so a slow item does not hold up the rest."""
+
+    def __init__(self, fn: Callable, items: list):
+        self._fn, self._items = fn, items
+        n = len(items)
+        self._tok_r, tok_w = os.pipe()
+        _write_all(tok_w, b"".join(i.to_bytes(2, "little") for i in range(n)))
+        os.close(tok_w)
+
+        def take_items():  # the child: take items until none is left, send back what it did
+            done = []
+            while (i := self._next()) is not None:
+                ok, value = _outcome(fn, items[i])
+                done.append((i, ok, value))
+                if not ok:
+                    break
+            return done
+
+        self._pid, self._res_r = _fork(take_items)
+        self._open = True
+
+    def _next(self):
+        b = os.read(self._tok_r, 2)
         return int.from_bytes(b, "little") if len(b) == 2 else None
 
-    def take_items():  # the child: take items until none is left, send back what it did
-        done = []
-        while (i := next_item()) is not None:
-            ok, value = _outcome(fn, items[i])
-            done.append((i, ok, value))
-            if not ok:
-                break
-        return done
-
-    pid, res_r = _fork(take_items)
-    results: dict = {}
-    reaped = False
-    try:
+    def results(self) -> list:
+        """Every item's ``fn`` value, in order: the items no process has taken yet are done here, then the
+        child's are collected (an item it could not finish is done here; its exception is raised here)."""
+        fn, items = self._fn, self._items
+        results: dict = {}
+        reaped = False
         try:
-            while (i := next_item()) is not None:
-                results[i] = fn(items[i])
-        finally:
-            os.close(tok_r)
-        data = _read_all(res_r)
-        os.waitpid(pid, 0)
-        reaped = True
-        for i, ok, value in (pickle.loads(data) if data else []):
-            if not ok:
-                raise value
-            results[i] = value
-    finally:
-        os.close(res_r)
-        if not reaped:
             try:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-            except (ProcessLookupError, ChildProcessError):
-                pass
-    for i in range(n):  # what the child took and did not finish
-        if i not in results:
-            results[i] = fn(items[i])
-    return [results[i] for i in range(n)]
+                while (i := self._next()) is not None:
+                    results[i] = fn(items[i])
+            finally:
+                os.close(self._tok_r)
+            data = _read_all(self._res_r)
+            os.waitpid(self._pid, 0)
+            reaped = True
+            for i, ok, value in (pickle.loads(data) if data else []):
+                if not ok:
+                    raise value
+                results[i] = value
+        finally:
+            self._open = False
+            os.close(self._res_r)
+            if not reaped:
+                _kill(self._pid)
+        for i in range(len(items)):  # what the child took and did not finish
+            if i not in results:
+                results[i] = fn(items[i])
+        return [results[i] for i in range(len(items))]
+
+    def cancel(self) -> None:
+        """Stop the child and close the pipes (the items are not needed)."""
+        if self._open:
+            self._open = False
+            _kill(self._pid)
+            os.close(self._tok_r)
+            os.close(self._res_r)
+
+
+def _kill(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass
 
 
 def _fork(work: Callable) -> tuple:
@@ -217,3 +244,164 @@ class Forked:
 def fork_call(fn: Callable) -> Forked:
     """Start ``fn()`` in a forked process (see :func:`fork_map` for when a fork is made) and return at once."""
     return Forked(fn)
+
+
+def _send(fd: int, value) -> None:
+    data = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+    _write_all(fd, len(data).to_bytes(8, "little") + data)
+
+
+def _receive(fd: int):
+    """The next :func:`_send` message of pipe ``fd``; None if its writer closed it first (it died)."""
+    def exactly(n: int):
+        chunks, got = [], 0
+        while got < n:
+            b = os.read(fd, min(n - got, 1 << 20))
+            if not b:
+                return None
+            chunks.append(b)
+            got += len(b)
+        return b"".join(chunks)
+
+    head = exactly(8)
+    data = None if head is None else exactly(int.from_bytes(head, "little"))
+    return None if data is None else pickle.loads(data)
+
+
+def _token_bytes(n: int) -> bytes:
+    return b"".join(i.to_bytes(2, "little") for i in range(n))
+
+
+def _take(tok: int):
+    """The next item number of token pipe ``tok``, None when none is left."""
+    b = os.read(tok, 2)
+    return int.from_bytes(b, "little") if len(b) == 2 else None
+
+
+def _take_all(fn: Callable, items: list, tok: int) -> list:
+    """The child's share of a map: (item, ok, value) of each item it took, up to the first that failed."""
+    done = []
+    while (i := _take(tok)) is not None:
+        ok, value = _outcome(fn, items[i])
+        done.append((i, ok, value))
+        if not ok:
+            break
+    return done
+
+
+def _share_here(fn: Callable, items: list, tok: int, up: int) -> list:
+    """This process's share of a map (the items left in ``tok``), then the child's (its message on ``up``)
+    merged in; what the child took and did not finish is done here, its exception raised here."""
+    results: dict = {}
+    while (i := _take(tok)) is not None:
+        results[i] = fn(items[i])
+    for i, ok, value in _receive(up) or []:
+        if not ok:
+            raise value
+        results[i] = value
+    for i in range(len(items)):
+        if i not in results:
+            results[i] = fn(items[i])
+    return [results[i] for i in range(len(items))]
+
+
+def fork_map_then(fn: Callable, items: Sequence, between: Callable, fn2: Callable, workers: int = 2) -> tuple:
+    """``out = [fn(x) for x in items]``, then ``items2 = list(between(out))`` (here), then
+    ``[fn2(y) for y in items2]``: both maps shared out as :func:`fork_map` shares its items, with one forked
+    child for the two. (A fork of a large process costs ~10 ms, and after it each process's first write to
+    every page they share several times that.) ``items2`` must pickle: the child gets them through a pipe.
+    Returns (``out``, ``items2``, the second map's values)."""
+    items = list(items)
+    if workers < 2 or len(items) < 2 or not fork_allowed() or len(items) > 16_000:
+        out = fork_map(fn, items, workers)
+        items2 = list(between(out))
+        return out, items2, fork_map(fn2, items2, workers)
+    tok1_r, tok1_w = os.pipe()
+    _write_all(tok1_w, _token_bytes(len(items)))
+    os.close(tok1_w)
+    down_r, down_w = os.pipe()  # the second items, to the child
+    tok2_r, tok2_w = os.pipe()  # the second map's item numbers, once its items are known
+    up_r, up_w = os.pipe()  # each map's results, from the child
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        global _IN_CHILD
+        _IN_CHILD = True
+        code = 0
+        try:
+            for fd in (up_r, down_w, tok2_w):
+                os.close(fd)
+            done = _take_all(fn, items, tok1_r)
+            _send(up_w, done)
+            items2 = _receive(down_r) if all(ok for _, ok, _ in done) else None
+            if items2 is not None:
+                _send(up_w, _take_all(fn2, items2, tok2_r))
+        except BaseException:  # noqa: BLE001 - the parent sees no data and does the work itself
+            code = 1
+        finally:
+            os._exit(code)
+    for fd in (up_w, down_r):
+        os.close(fd)
+    open_fds = [tok1_r, down_w, tok2_r, tok2_w, up_r]
+    reaped = False
+    try:
+        out = _share_here(fn, items, tok1_r, up_r)
+        items2 = list(between(out))
+        shared = items2 if len(items2) <= 16_000 else []  # (the work list must fit in a pipe: 64 KiB)
+        try:
+            _send(down_w, shared)
+        except BrokenPipeError:  # (the child is gone: the second map's items all done here)
+            pass
+        _write_all(tok2_w, _token_bytes(len(shared)))
+        for fd in (down_w, tok2_w):
+            os.close(fd)
+            open_fds.remove(fd)
+        out2 = _share_here(fn2, shared, tok2_r, up_r)
+        os.waitpid(pid, 0)
+        reaped = True
+        return out, items2, out2 if shared is items2 else fork_map(fn2, items2, workers)
+    finally:
+        for fd in open_fds:
+            os.close(fd)
+        if not reaped:
+            _kill(pid)
+
+
+class ForkedMap:
+    """``[fn(x) for x in items]`` started in a forked process (:func:`fork_map_ahead`): :meth:`result` does the
+    items the child has not started yet in this process, and waits for the rest; :meth:`cancel` stops the
+    child."""
+
+    def __init__(self, fn: Callable, items: Sequence):
+        self._fn, self._items = fn, list(items)
+        self._shared = _Shared(fn, self._items) if len(self._items) and fork_allowed() else None
+        self._value = None
+
+    def result(self) -> list:
+        """The items' values, in order (all computed here if no process could be forked)."""
+        if self._value is None:
+            if self._shared is None:
+                self._value = [self._fn(x) for x in self._items]
+            else:
+                shared, self._shared = self._shared, None
+                self._value = shared.results()
+        return self._value
+
+    def cancel(self) -> None:
+        """Stop the child if it still runs (no-op without one)."""
+        if self._shared is not None:
+            self._shared.cancel()
+            self._shared = None  # (asked for after all: computed here)
+
+    def __del__(self):  # never leave a child behind
+        try:
+            self.cancel()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def fork_map_ahead(fn: Callable, items: Sequence) -> ForkedMap:
+    """Start ``[fn(x) for x in items]`` in a forked process and return at once (see :func:`fork_map` for when a
+    fork is made); the caller joins in on :meth:`ForkedMap.result`."""
+    return ForkedMap(fn, items)

@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ._parallel import call as _call
-from ._parallel import fork_call, fork_map
+from ._parallel import fork_map, fork_map_ahead, fork_map_then
 from .fitting import LBSRegistration
 from .geometry import _cross, _lo_hi, _query_self, _rowdot, _rownorm
 from .template import Template
@@ -1572,29 +1572,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return dict(h=h, perm=perm, ids=ids, tgt=tgt, Rw=Rw, trans=trans, scale=scale, pair=float(np.median(dist)),
                     roles=roles, dist=dist, dropped=dropped, kept=kept)
 
-    # the labellings are independent: shared out between this process and a forked one (two cores)
-    fits = fork_map(pair_fit, list(enumerate(hyps)), _WORKERS)
-    cands, seen = [], set()
-    for f in fits:
-        h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
-        dropped = f.pop("dropped")
-        info[f"hypothesis_{h}_pairs"] = f["pair"]
-        info[f"hypothesis_{h}_tips"] = [int(x) for x in f["perm"]]
-        info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == q])), 4) if np.any(roles == q) else None
-                                         for q in range(6)]
-        if dropped:
-            info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
-        key = tuple(int(f["perm"][q]) if np.any(roles == q) else -1 for q in range(5))
-        if key in seen:  # the same labelling once its unusable limbs are dropped
-            continue
-        seen.add(key)
-        cands.append(dict(f, h=h, roles=roles))
-        if progress:
-            progress(h + 1, len(hyps) + max(1, n_registrations))
-    info["t_pairs"] = time.perf_counter() - t0
     # ---- 3. surface registration of the best few; the best surface fit wins
     # a quick surface registration of every labelling (few points, few steps) ranks them; the best few get
-    # the full one
+    # the full one (the screening follows the pair fits in the same forked child, below)
     screen0 = reg.resampled(800, seed + 2)
     schedule = _SCREEN_STEPS + ((0.03, 0.5), (0.03, 0.5), (0.02, 0.6), (0.02, 0.6))
 
@@ -1624,7 +1604,31 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy, (Rw, trans, screen.c.copy(),
                                                                                screen.scale)
 
-    scores = fork_map(screen_one, cands, _WORKERS)
+    def candidates(fits):
+        """The labellings' pair fits recorded, each labelling once (as its unusable limbs are dropped)."""
+        cands, seen = [], set()
+        for f in fits:
+            h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
+            dropped = f.pop("dropped")
+            info[f"hypothesis_{h}_pairs"] = f["pair"]
+            info[f"hypothesis_{h}_tips"] = [int(x) for x in f["perm"]]
+            info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == q])), 4) if np.any(roles == q)
+                                             else None for q in range(6)]
+            if dropped:
+                info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
+            key = tuple(int(f["perm"][q]) if np.any(roles == q) else -1 for q in range(5))
+            if key in seen:  # the same labelling once its unusable limbs are dropped
+                continue
+            seen.add(key)
+            cands.append(dict(f, h=h, roles=roles))
+            if progress:
+                progress(h + 1, len(hyps) + max(1, n_registrations))
+        info["t_pairs"] = time.perf_counter() - t0
+        return cands
+
+    # the labellings are independent: their pair fits, then the screening of the labellings they leave, shared out
+    # between this process and one forked child (two cores)
+    _, cands, scores = fork_map_then(pair_fit, list(enumerate(hyps)), candidates, screen_one, _WORKERS)
     info["t_screen"] = time.perf_counter() - t0
     for c, (energy, sc, fit_s) in zip(cands, scores):
         c["energy"], c["screen"], c["screened"] = energy, sc, fit_s
@@ -1847,8 +1851,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
 
     def ahead(xs):
         """The looks of labellings ``xs`` started in a forked process, on the core this one leaves idle (a
-        refinement's steps use one): (``xs``, the work under way), or None (nothing to look at, one core)."""
-        return (xs, fork_call(partial(list, map(look, xs)))) if xs and _WORKERS > 1 else None
+        refinement's steps use one): (``xs``, the work under way), or None (nothing to look at, one core).
+        This process takes the looks not yet started when it asks for them."""
+        return (xs, fork_map_ahead(look, xs)) if xs and _WORKERS > 1 else None
 
     def taken(spec, alts):
         """The looks ``spec`` (:func:`ahead`) made of ``alts``, by rank (waiting for them where ``alts`` are

@@ -134,3 +134,109 @@ def test_fork_call_raises_the_childs_exception():
 
     with pytest.raises(KeyError, match="missing bone"):
         fork_call(bad).result()
+
+
+@needs_fork
+def test_fork_map_then_shares_both_maps_with_one_child():
+    from o3dskin._parallel import fork_map_then
+
+    forks = []
+    real_fork = os.fork
+
+    def counted_fork():
+        forks.append(1)
+        return real_fork()
+
+    between_pids = []
+
+    def between(out):  # runs here, on the first map's values in order
+        between_pids.append(os.getpid())
+        return [("second", v) for v, _ in out]
+
+    def first(x):
+        time.sleep(0.01)
+        return x * x, os.getpid()
+
+    def second(item):
+        time.sleep(0.01)
+        return item[1] + 1, os.getpid(), _parallel._IN_CHILD
+
+    os.fork = counted_fork
+    try:
+        out, items2, out2 = fork_map_then(first, range(20), between, second)
+    finally:
+        os.fork = real_fork
+    assert len(forks) == 1 and between_pids == [os.getpid()]
+    assert [v for v, _ in out] == [x * x for x in range(20)] and len({p for _, p in out}) == 2
+    assert items2 == [("second", x * x) for x in range(20)]
+    assert [v for v, _, _ in out2] == [x * x + 1 for x in range(20)]
+    pids2 = {p for _, p, _ in out2}
+    assert os.getpid() in pids2 and len(pids2) == 2 and any(c for _, _, c in out2)  # (both took some)
+
+
+@needs_fork
+def test_fork_map_then_raises_either_maps_exception_and_survives_a_dead_child():
+    from o3dskin._parallel import fork_map_then
+
+    def bad_first(x):
+        time.sleep(0.01)
+        if x == 5:
+            raise ValueError("first map, item 5")
+        return x
+
+    for _ in range(2):  # item 5 may fall to either process
+        with pytest.raises(ValueError, match="first map, item 5"):
+            fork_map_then(bad_first, range(10), list, lambda y: y)
+
+    def bad_second(y):
+        time.sleep(0.01)
+        if y == 7:
+            raise KeyError("second map, item 7")
+        return y
+
+    for _ in range(2):
+        with pytest.raises(KeyError, match="second map, item 7"):
+            fork_map_then(lambda x: (time.sleep(0.01), x)[1], range(10), list, bad_second)
+
+    def dies_in_second(y):
+        time.sleep(0.01)
+        if _parallel._IN_CHILD:
+            os._exit(3)
+        return -y
+
+    out, items2, out2 = fork_map_then(lambda x: (time.sleep(0.01), x)[1], range(8), list, dies_in_second)
+    assert out == items2 == list(range(8)) and out2 == [-y for y in range(8)]
+
+
+@needs_fork
+def test_fork_map_ahead_runs_beside_and_the_caller_joins_in():
+    from o3dskin._parallel import fork_map_ahead
+
+    def fn(x):
+        time.sleep(0.2)
+        return x + 1, os.getpid()
+
+    job = fork_map_ahead(fn, range(6))
+    time.sleep(0.1)  # (the child has started its first item)
+    out = job.result()
+    assert [v for v, _ in out] == [1, 2, 3, 4, 5, 6]
+    pids = [p for _, p in out]
+    assert pids[0] != os.getpid() and os.getpid() in pids  # the child's first, this process took some
+    assert job.result() is out
+    slow = fork_map_ahead(lambda x: time.sleep(30) if _parallel._IN_CHILD else x, [1, 2])
+    t = time.perf_counter()
+    slow.cancel()  # killed, not waited for
+    assert time.perf_counter() - t < 5.0
+    assert slow.result() == [1, 2]  # asked for after all: computed here
+
+
+def test_fork_map_then_and_ahead_without_a_fork(monkeypatch):
+    from o3dskin._parallel import fork_map_ahead, fork_map_then
+
+    monkeypatch.setenv("O3DSKIN_FORK", "0")
+    out, items2, out2 = fork_map_then(lambda x: x * 2, range(5), lambda o: o[::-1], lambda y: (y, os.getpid()))
+    assert out == [0, 2, 4, 6, 8] and items2 == [8, 6, 4, 2, 0] and [y for y, _ in out2] == items2
+    calls = []
+    job = fork_map_ahead(lambda x: calls.append(x) or x, [3, 4])
+    assert calls == []  # nothing ran yet
+    assert job.result() == [3, 4] and calls == [3, 4]
