@@ -228,6 +228,14 @@ def _unit_rows(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(_rownorm(v), 1e-12)[:, None]
 
 
+def _unordered(answers: tuple, order: np.ndarray) -> tuple:
+    """A kd-tree's (distances, indices) for questions asked in ``order``, put back in the questions' own order."""
+    d, i = answers
+    dd, ii = np.empty_like(d), np.empty_like(i)
+    dd[order], ii[order] = d, i
+    return dd, ii
+
+
 def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``cho_solve(cho_factor(A), b)`` for a symmetric positive definite float64 ``A``: the same LAPACK routines
     (``potrf``, ``potrs``) without SciPy's per-call wrapping (~0.15 ms a solve; registrations make hundreds)."""
@@ -325,6 +333,7 @@ class LBSRegistration:
         # then the same to ~1e-3 of their size; a nearly singular one (no damping) converges less far
         self.single = bool(single_precision)
         self._singles: dict = {}  # single-precision copies of template arrays (:meth:`_single`)
+        self._order_key = None  # (:meth:`_query_orders`)
 
     def _sample(self, max_points: int, seed: int) -> None:
         """The target points (and template vertices) the closest-point pairs are drawn from."""
@@ -482,8 +491,10 @@ class LBSRegistration:
         # built every step: the quick build pays (sliding midpoint, larger leaves, not compacted: ~20% less than the
         # default build + query here, the same neighbours)
         tree_P = cKDTree(P[: self.ns], leafsize=32, balanced_tree=False, compact_nodes=False)
-        # (the searches bounded by ``max_dist``: the same neighbours within it, a pair beyond is rejected anyway)
-        d1, i1 = tree_P.query(self.T, distance_upper_bound=max_dist, workers=workers)  # target -> template
+        # (the searches bounded by ``max_dist``: the same neighbours within it, a pair beyond is rejected anyway;
+        # asked in a spatially coherent order, the answers put back in the points' order: ~10% quicker)
+        o1, T_o, o2, tsel_o = self._query_orders()
+        d1, i1 = _unordered(tree_P.query(T_o, distance_upper_bound=max_dist, workers=workers), o1)  # target -> tpl.
         t1 = np.flatnonzero(d1 < max_dist)
         i1 = i1[t1]
         # (rows gathered by np.take: ~3x quicker than fancy indexing for three columns, the same rows)
@@ -491,13 +502,26 @@ class LBSRegistration:
         i1, t1 = i1[keep], t1[keep]
         if not both_ways:
             return i1, np.take(self.T, t1, 0), np.take(self.Tn, t1, 0)
-        d2, j2 = self.tree_T.query(np.take(P, self.tsel, 0), distance_upper_bound=max_dist, workers=workers)
+        d2, j2 = _unordered(self.tree_T.query(np.take(P, tsel_o, 0), distance_upper_bound=max_dist, workers=workers),
+                            o2)
         v2 = np.flatnonzero(d2 < max_dist)
         j2 = j2[v2]
         keep = _rowdot(un(np.take(Pn, self.tsel[v2], 0)), np.take(self.Tn, j2, 0)) > cos_min
         v2, j2 = v2[keep], j2[keep]
         t = np.concatenate([t1, j2])
         return np.concatenate([i1, self.tsel[v2]]), np.take(self.T, t, 0), np.take(self.Tn, t, 0)
+
+    def _query_orders(self):
+        """(order, target sample in it, order, template sample in it): the samples' closest-point questions in
+        the leaf order of a kd-tree of each (the target sample's own tree; the template sample's at rest), made
+        once per sample. Any order gives the same answers."""
+        key = self._order_key
+        if key is None or key[0] is not self.T or key[1] is not self.tsel:
+            o1 = self.tree_T.indices if self.tree_T.n == len(self.T) else np.arange(len(self.T))
+            o2 = cKDTree(np.take(self.V, self.tsel, 0)).indices
+            key = (self.T, self.tsel, o1, np.take(self.T, o1, 0), o2, np.take(self.tsel, o2))
+            self._order_key = key
+        return key[2:]
 
     def residual(self, Rw, trans, max_dist=0.05, cos_min=0.3) -> float:
         P, _, _ = self.posed(Rw, trans)

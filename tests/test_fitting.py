@@ -401,7 +401,8 @@ def test_a_window_steps_like_the_whole_registration():
 def test_pairs_are_the_brute_force_nearest_within_the_distance_and_normal_tests():
     """The closest-point pairs (searches bounded by the pair distance) are, in order, those of an exhaustive
     search: each target point's nearest template vertex, then each sampled template vertex's nearest target
-    point, kept where nearer than ``max_dist`` and facing alike."""
+    point, kept where nearer than ``max_dist`` and facing alike. (The searches are asked in the samples' kd-tree
+    leaf order, the answers put back in the points' order; a new sample gets its own orders.)"""
     from scipy.spatial.distance import cdist
 
     tpl = load_template()
@@ -409,9 +410,20 @@ def test_pairs_are_the_brute_force_nearest_within_the_distance_and_normal_tests(
     T = tpl.vertices[rng.choice(tpl.n_vertices, 700, replace=False)] + rng.normal(scale=0.02, size=(700, 3))
     Tn = rng.normal(size=(700, 3))
     Tn /= np.linalg.norm(Tn, axis=1, keepdims=True)
-    reg = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, T, Tn, max_points=500, seed=1)
-    P, _, _ = reg.posed(np.tile(np.eye(3), (tpl.skeleton.n_bones, 1, 1)), np.zeros(3))
-    Pn = reg.vertex_normals(P, tpl.faces)
+    reg0 = LBSRegistration(tpl.vertices, tpl.faces, tpl.weights, tpl.skeleton, T, Tn, max_points=500, seed=1)
+    P, _, _ = reg0.posed(np.tile(np.eye(3), (tpl.skeleton.n_bones, 1, 1)), np.zeros(3))
+    Pn = reg0.vertex_normals(P, tpl.faces)
+    reg0.pairs(P, Pn, 0.03, 0.2)
+    reg1 = reg0.resampled(400, 5)  # (a copy with the first one's orders at hand, and a sample of its own)
+    for reg in (reg0, reg1):
+        o1, _, o2, _ = reg._query_orders()
+        assert len(o1) == len(reg.T) and len(o2) == len(reg.tsel)
+        assert not np.array_equal(o1, np.arange(len(o1))) and not np.array_equal(o2, np.arange(len(o2)))
+        _check_pairs(reg, P, Pn, cdist)
+    assert reg1._query_orders()[0] is not reg0._query_orders()[0]
+
+
+def _check_pairs(reg, P, Pn, cdist):
     for max_dist, cos_min in ((0.03, 0.2), (0.01, -1.0), (np.inf, -1.0)):
         vi, tp, nn = reg.pairs(P, Pn, max_dist, cos_min)
         D1 = cdist(reg.T, P[: reg.ns])
