@@ -588,6 +588,10 @@ _LOOKS_AHEAD = 2  # second opinions registered beside the choice's refinement (s
 # from ~0.05 less to ~0.15 more on the benchmarks' targets)
 _AHEAD_BELOW = _SECOND_OPINION_BELOW + 0.05
 _OPINION_ROUNDS = 2  # rounds of second opinions while the map stays doubtful
+# a second opinion whose look beats the choice (both refined and as registered, as far as known when it is
+# looked at) is refined at once, in whichever process looked at it, beside the other looks (tests: off — the
+# same choices, refined after all looks)
+_REFINE_AT_ONCE = True
 # an alternative replaces the choice only where it explains the target better by this much (mean confidence): a
 # jointed mannequin's fighting stance took a crossed-legs labelling on 0.4997 against 0.4964
 _OPINION_MARGIN = 0.005
@@ -1820,7 +1824,9 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return finish(r2, R2, t2, r2.c.copy(), r2.scale)
 
     def refined_look(lk):
-        """:func:`refined` of a labelling :func:`look` registered already."""
+        """:func:`refined` of a labelling :func:`look` registered already (and perhaps refined)."""
+        if lk[4] is not None:
+            return lk[4]
         r2 = reg.with_state(lk[0])
         return finish(r2, lk[1], lk[2], r2.c.copy(), r2.scale)
 
@@ -1833,7 +1839,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
         if qs[j] > q_ref and (q_reg is None or qs[j] > q_reg):
-            f2 = looked[j][4] if looked[j][4] is not None else refined_look(looked[j])
+            f2 = refined_look(looked[j])
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean() + margin:
                 return xs[j], f2, qs[j]
@@ -1849,11 +1855,13 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 seen_h.add(x["h"])
         return alts[:_SECOND_OPINIONS]
 
-    def ahead(xs):
+    def ahead(xs, bar):
         """The looks of labellings ``xs`` started in a forked process, on the core this one leaves idle (a
         refinement's steps use one): (``xs``, the work under way), or None (nothing to look at, one core).
-        This process takes the looks not yet started when it asks for them."""
-        return (xs, fork_map_ahead(look, xs)) if xs and _WORKERS > 1 else None
+        This process takes the looks not yet started when it asks for them. A look above ``bar`` (what an
+        alternative must beat to be refined, as far as known) is refined at once, beside the other looks."""
+        bar = bar if _REFINE_AT_ONCE else None
+        return (xs, fork_map_ahead(partial(look, q_ref=bar), xs)) if xs and _WORKERS > 1 else None
 
     def taken(spec, alts):
         """The looks ``spec`` (:func:`ahead`) made of ``alts``, by rank (waiting for them where ``alts`` are
@@ -1885,16 +1893,21 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         # refinement leaves idle, where the map may turn out doubtful: the choice, before its refinement, explains
         # the look sample less than _AHEAD_BELOW; they are stopped if the map is not doubtful. Else the refinement
         # runs alone, undisturbed (the looks, if needed after all, follow it: the same looks)
-        spec = ahead(alternatives(c)[:_LOOKS_AHEAD]) if q0 < _AHEAD_BELOW else None
+        spec = ahead(alternatives(c)[:_LOOKS_AHEAD], q0) if q0 < _AHEAD_BELOW else None
         fin = finish(reg, Rw, trans, shape_c, scale)
     conf0 = float(fin["conf"].mean())
     alts = alternatives(c) if conf0 < _SECOND_OPINION_BELOW else []
     pre = taken(spec, alts)  # second opinions already registered (by their rank among the alternatives)
 
-    def opinions(c, fin, q_reg, alts, pre, key):
+    def bar_of(fin, q_reg):
+        """(the look of the refined choice ``fin``, what an alternative's look must beat to be refined)."""
+        q_ref = float(explained(fin["posed"], look_idx)[0].mean())
+        return q_ref, q_ref if q_reg is None else max(q_ref, q_reg)
+
+    def opinions(c, fin, q_reg, alts, pre, key, bar):
         """The alternatives ``alts`` (``pre``: those registered already, by rank) against the choice (``c``,
-        ``fin``; its look as registered ``q_reg``, None if not known); returns the better explained (as
-        :func:`better_look`)."""
+        ``fin``; its look as registered ``q_reg``, None if not known; ``bar``: :func:`bar_of`); returns the
+        better explained (as :func:`better_look`)."""
         conf = float(fin["conf"].mean())
         if alts and conf < _FULL_OPINION_BELOW:
             others = fork_map(_call, [partial(refined_look, pre[j]) if j in pre else partial(refined, x)
@@ -1905,12 +1918,12 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             if j > 0 and scores[j] > scores[0] + _OPINION_MARGIN:
                 c, fin, q_reg = alts[j - 1], others[j - 1], None
         elif alts:
-            # (not refined on their threads as they finish, as the hand looks are: three alternatives on two
-            # threads, often all better than the doubtful choice, would be refined all three where one is kept)
-            q_ref = float(explained(fin["posed"], look_idx)[0].mean())
-            rest = iter(fork_map(look, [x for j, x in enumerate(alts) if j not in pre], _WORKERS, fork=False))
+            # (each refined as it is looked at where it beats the choice both refined and as registered — rarely
+            # more than one, where a bar of the refined choice alone often let all three through)
+            rest = iter(fork_map(partial(look, q_ref=bar[1] if _REFINE_AT_ONCE else None),
+                                 [x for j, x in enumerate(alts) if j not in pre], _WORKERS, fork=False))
             looked = [pre[j] if j in pre else next(rest) for j in range(len(alts))]
-            c, fin, q_reg = better_look(q_ref, alts, looked, c, fin, key, _OPINION_MARGIN, q_reg)
+            c, fin, q_reg = better_look(bar[0], alts, looked, c, fin, key, _OPINION_MARGIN, q_reg)
         return c, fin, q_reg
 
     if conf0 < _SECOND_OPINION_BELOW:
@@ -1933,8 +1946,10 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 if not alts:
                     break
             tried |= {x["h"] for x in alts}
-            spec = ahead(alternatives(c, tried)) if rnd + 1 < _OPINION_ROUNDS else None
-            c, fin, q_reg = opinions(c, fin, q_reg, alts, pre, "second_opinion" + (f"_{rnd + 1}" if rnd else ""))
+            bar = bar_of(fin, q_reg)
+            spec = ahead(alternatives(c, tried), bar[1]) if rnd + 1 < _OPINION_ROUNDS else None
+            c, fin, q_reg = opinions(c, fin, q_reg, alts, pre, "second_opinion" + (f"_{rnd + 1}" if rnd else ""),
+                                     bar)
         taken(spec, [])
     if float(fin["conf"].mean()) < _RELABEL_BELOW:
         # no labelling explains the target (its tips mislabelled: the body upside down, a foot taken for the

@@ -602,6 +602,25 @@ def test_a_second_opinion_is_refined_only_if_it_looks_better_than_the_choice_reg
     assert _err(cor, c.template_points[sh.index_map]).mean() < 0.015
 
 
+def test_second_opinions_refined_at_once_or_after_all_looks_are_the_same(tpl, monkeypatch):
+    """A second opinion whose look beats the choice is refined at once, beside the other looks (in the forked
+    process, if that one looked at it): the same records, choice and map as when it is refined after all
+    looks. The seed-7 walk cloud's second round replaces its choice this way (0.74 -> 0.90)."""
+    import o3dskin.correspondence as corr_mod
+
+    c = Generator(7).case(11, kind="cloud", style="walk")
+    sh = clean(as_shape(c.points))
+    runs = []
+    for at_once in (True, False):
+        monkeypatch.setattr(corr_mod, "_REFINE_AT_ONCE", at_once)
+        runs.append(correspond(tpl, sh, seed=11))
+    so2 = runs[0].info["second_opinion_2"]
+    assert len(so2) == 1 + 3 + 3 + 2 and so2[-1] > so2[-2] + 0.1  # (an alternative refined, and kept)
+    for key in ("second_opinion", "second_opinion_2", "judged_confidence", "hypothesis"):
+        assert runs[0].info[key] == runs[1].info[key], key
+    np.testing.assert_array_equal(runs[0].template_points, runs[1].template_points)
+
+
 def test_dropped_hand_looked_at_again(tpl):
     """A hand that fits its rings badly: the labelling drops that hand and starts the arm hanging down; looked at
     again with the hand kept, the better explained map wins (a sparse scan of a relaxed pose: 12.8 cm without the
