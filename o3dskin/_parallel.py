@@ -37,15 +37,6 @@ def call(f: Callable):
     return f()
 
 
-def _read_all(fd: int) -> bytes:
-    chunks = []
-    while True:
-        b = os.read(fd, 1 << 20)
-        if not b:
-            return b"".join(chunks)
-        chunks.append(b)
-
-
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
@@ -85,63 +76,33 @@ class _Shared:
 
     def __init__(self, fn: Callable, items: list):
         self._fn, self._items = fn, items
-        n = len(items)
-        self._tok_r, tok_w = os.pipe()
-        _write_all(tok_w, b"".join(i.to_bytes(2, "little") for i in range(n)))
-        os.close(tok_w)
-
-        def take_items():  # the child: take items until none is left, send back what it did
-            done = []
-            while (i := self._next()) is not None:
-                ok, value = _outcome(fn, items[i])
-                done.append((i, ok, value))
-                if not ok:
-                    break
-            return done
-
-        self._pid, self._res_r = _fork(take_items)
+        self._tok = _token_pipe(len(items))
+        self._pid, self._up = _fork(lambda up: _send(up, _take_all(fn, items, self._tok)))
         self._open = True
-
-    def _next(self):
-        b = os.read(self._tok_r, 2)
-        return int.from_bytes(b, "little") if len(b) == 2 else None
 
     def results(self) -> list:
         """Every item's ``fn`` value, in order: the items no process has taken yet are done here, then the
         child's are collected (an item it could not finish is done here; its exception is raised here)."""
-        fn, items = self._fn, self._items
-        results: dict = {}
         reaped = False
         try:
-            try:
-                while (i := self._next()) is not None:
-                    results[i] = fn(items[i])
-            finally:
-                os.close(self._tok_r)
-            data = _read_all(self._res_r)
+            out = _share_here(self._fn, self._items, self._tok, self._up)
             os.waitpid(self._pid, 0)
             reaped = True
-            for i, ok, value in (pickle.loads(data) if data else []):
-                if not ok:
-                    raise value
-                results[i] = value
+            return out
         finally:
-            self._open = False
-            os.close(self._res_r)
-            if not reaped:
-                _kill(self._pid)
-        for i in range(len(items)):  # what the child took and did not finish
-            if i not in results:
-                results[i] = fn(items[i])
-        return [results[i] for i in range(len(items))]
+            self._close(reaped)
 
     def cancel(self) -> None:
         """Stop the child and close the pipes (the items are not needed)."""
+        self._close(False)
+
+    def _close(self, reaped: bool) -> None:
         if self._open:
             self._open = False
-            _kill(self._pid)
-            os.close(self._tok_r)
-            os.close(self._res_r)
+            os.close(self._tok)
+            os.close(self._up)
+            if not reaped:
+                _kill(self._pid)
 
 
 def _kill(pid: int) -> None:
@@ -152,8 +113,9 @@ def _kill(pid: int) -> None:
         pass
 
 
-def _fork(work: Callable) -> tuple:
-    """A forked child that sends back ``work()`` pickled through a pipe and exits: (its pid, the pipe's read end)."""
+def _fork(work: Callable, close: Sequence = ()) -> tuple:
+    """A forked child that runs ``work(up)`` — it sends its results with :func:`_send` on the pipe ``up`` — and
+    exits; ``close``: the parent's pipe ends the child must not hold. Returns (its pid, the pipe's read end)."""
     r, w = os.pipe()
     sys.stdout.flush()
     sys.stderr.flush()
@@ -163,8 +125,9 @@ def _fork(work: Callable) -> tuple:
         _IN_CHILD = True
         code = 0
         try:
-            os.close(r)
-            _write_all(w, pickle.dumps(work(), protocol=pickle.HIGHEST_PROTOCOL))
+            for fd in (r, *close):
+                os.close(fd)
+            work(w)
         except BaseException:  # noqa: BLE001 - the parent sees no data and does the work itself
             code = 1
         finally:
@@ -197,19 +160,19 @@ class Forked:
     def __init__(self, fn: Callable):
         self._fn, self._pid, self._fd, self._done = fn, None, None, False
         if fork_allowed():
-            self._pid, self._fd = _fork(lambda: _outcome(fn))
+            self._pid, self._fd = _fork(lambda up: _send(up, _outcome(fn)))
 
     def result(self):
         """``fn()``'s value (computed here if no process could be forked, or the child died)."""
         if self._pid is None or self._done:  # (no child, or it was cancelled)
             return self._fn()
         try:
-            data = _read_all(self._fd)
+            got = _receive(self._fd)
         finally:
             self._close()
-        if not data:
+        if got is None:
             return self._fn()
-        ok, value = pickle.loads(data)
+        ok, value = got
         if not ok:
             raise value
         self._fn = lambda: value  # (asked again: the same value)
@@ -272,6 +235,15 @@ def _token_bytes(n: int) -> bytes:
     return b"".join(i.to_bytes(2, "little") for i in range(n))
 
 
+def _token_pipe(n: int) -> int:
+    """The read end of a pipe holding the item numbers 0..n-1 (its write end closed: read to the end, it is
+    empty)."""
+    r, w = os.pipe()
+    _write_all(w, _token_bytes(n))
+    os.close(w)
+    return r
+
+
 def _take(tok: int):
     """The next item number of token pipe ``tok``, None when none is left."""
     b = os.read(tok, 2)
@@ -316,33 +288,19 @@ def fork_map_then(fn: Callable, items: Sequence, between: Callable, fn2: Callabl
         out = fork_map(fn, items, workers)
         items2 = list(between(out))
         return out, items2, fork_map(fn2, items2, workers)
-    tok1_r, tok1_w = os.pipe()
-    _write_all(tok1_w, _token_bytes(len(items)))
-    os.close(tok1_w)
+    tok1_r = _token_pipe(len(items))
     down_r, down_w = os.pipe()  # the second items, to the child
     tok2_r, tok2_w = os.pipe()  # the second map's item numbers, once its items are known
-    up_r, up_w = os.pipe()  # each map's results, from the child
-    sys.stdout.flush()
-    sys.stderr.flush()
-    pid = os.fork()
-    if pid == 0:
-        global _IN_CHILD
-        _IN_CHILD = True
-        code = 0
-        try:
-            for fd in (up_r, down_w, tok2_w):
-                os.close(fd)
-            done = _take_all(fn, items, tok1_r)
-            _send(up_w, done)
-            items2 = _receive(down_r) if all(ok for _, ok, _ in done) else None
-            if items2 is not None:
-                _send(up_w, _take_all(fn2, items2, tok2_r))
-        except BaseException:  # noqa: BLE001 - the parent sees no data and does the work itself
-            code = 1
-        finally:
-            os._exit(code)
-    for fd in (up_w, down_r):
-        os.close(fd)
+
+    def child(up):
+        done = _take_all(fn, items, tok1_r)
+        _send(up, done)
+        items2 = _receive(down_r) if all(ok for _, ok, _ in done) else None
+        if items2 is not None:
+            _send(up, _take_all(fn2, items2, tok2_r))
+
+    pid, up_r = _fork(child, close=(down_w, tok2_w))
+    os.close(down_r)
     open_fds = [tok1_r, down_w, tok2_r, tok2_w, up_r]
     reaped = False
     try:
