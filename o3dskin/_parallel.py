@@ -277,48 +277,58 @@ def _share_here(fn: Callable, items: list, tok: int, up: int) -> list:
     return [results[i] for i in range(len(items))]
 
 
-def fork_map_then(fn: Callable, items: Sequence, between: Callable, fn2: Callable, workers: int = 2) -> tuple:
-    """``out = [fn(x) for x in items]``, then ``items2 = list(between(out))`` (here), then
-    ``[fn2(y) for y in items2]``: both maps shared out as :func:`fork_map` shares its items, with one forked
-    child for the two. (A fork of a large process costs ~10 ms, and after it each process's first write to
-    every page they share several times that.) ``items2`` must pickle: the child gets them through a pipe.
-    Returns (``out``, ``items2``, the second map's values)."""
+def fork_chain(fn: Callable, items: Sequence, then: Sequence = (), workers: int = 2) -> list:
+    """``out = [fn(x) for x in items]``, then for each ``(between, fn_k)`` of ``then`` in turn: ``items_k =
+    list(between(the previous map's values))`` (here) and ``[fn_k(y) for y in items_k]``. Every map is shared
+    out as :func:`fork_map` shares its items, with one forked child for them all (a fork of a large process costs
+    ~10 ms, and after it each process's first write to every page they share several times that). The later
+    maps' items must pickle: the child gets them through a pipe. Returns [(items, out), (items_2, out_2), ...]."""
     items = list(items)
     if workers < 2 or len(items) < 2 or not fork_allowed() or len(items) > 16_000:
-        out = fork_map(fn, items, workers)
-        items2 = list(between(out))
-        return out, items2, fork_map(fn2, items2, workers)
-    tok1_r = _token_pipe(len(items))
-    down_r, down_w = os.pipe()  # the second items, to the child
-    tok2_r, tok2_w = os.pipe()  # the second map's item numbers, once its items are known
+        done = [(items, fork_map(fn, items, workers))]
+        for between, fn_k in then:
+            items_k = list(between(done[-1][1]))
+            done.append((items_k, fork_map(fn_k, items_k, workers)))
+        return done
+    fns = [fn] + [f for _, f in then]
+    toks = [_token_pipe(len(items))] + [os.pipe() for _ in then]  # (the later maps' numbers, once known)
+    down_r, down_w = os.pipe()  # the later maps' items, to the child
 
     def child(up):
-        done = _take_all(fn, items, tok1_r)
-        _send(up, done)
-        items2 = _receive(down_r) if all(ok for _, ok, _ in done) else None
-        if items2 is not None:
-            _send(up, _take_all(fn2, items2, tok2_r))
+        shared = items
+        for k, f in enumerate(fns):
+            done = _take_all(f, shared, toks[k] if k == 0 else toks[k][0])
+            _send(up, done)
+            if k + 1 == len(fns) or not all(ok for _, ok, _ in done):
+                return
+            shared = _receive(down_r)
+            if shared is None:
+                return
 
-    pid, up_r = _fork(child, close=(down_w, tok2_w))
+    pid, up_r = _fork(child, close=(down_w, *(w for _, w in toks[1:])))
     os.close(down_r)
-    open_fds = [tok1_r, down_w, tok2_r, tok2_w, up_r]
+    open_fds = [toks[0], down_w, *(fd for pair in toks[1:] for fd in pair), up_r]
     reaped = False
     try:
-        out = _share_here(fn, items, tok1_r, up_r)
-        items2 = list(between(out))
-        shared = items2 if len(items2) <= 16_000 else []  # (the work list must fit in a pipe: 64 KiB)
-        try:
-            _send(down_w, shared)
-        except BrokenPipeError:  # (the child is gone: the second map's items all done here)
-            pass
-        _write_all(tok2_w, _token_bytes(len(shared)))
-        for fd in (down_w, tok2_w):
-            os.close(fd)
-            open_fds.remove(fd)
-        out2 = _share_here(fn2, shared, tok2_r, up_r)
+        done = [(items, _share_here(fn, items, toks[0], up_r))]
+        for k, (between, fn_k) in enumerate(then, 1):
+            items_k = list(between(done[-1][1]))
+            shared = items_k if len(items_k) <= 16_000 else []  # (the work list must fit in a pipe: 64 KiB)
+            try:
+                _send(down_w, shared)
+            except BrokenPipeError:  # (the child is gone: this map's items all done here)
+                pass
+            tok_r, tok_w = toks[k]
+            _write_all(tok_w, _token_bytes(len(shared)))
+            os.close(tok_w)
+            open_fds.remove(tok_w)
+            out_k = _share_here(fn_k, shared, tok_r, up_r)
+            done.append((items_k, out_k if shared is items_k else fork_map(fn_k, items_k, workers)))
+        os.close(down_w)
+        open_fds.remove(down_w)
         os.waitpid(pid, 0)
         reaped = True
-        return out, items2, out2 if shared is items2 else fork_map(fn2, items2, workers)
+        return done
     finally:
         for fd in open_fds:
             os.close(fd)

@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ._parallel import call as _call
-from ._parallel import fork_map, fork_map_ahead, fork_map_then
+from ._parallel import fork_chain, fork_map, fork_map_ahead
 from .fitting import LBSRegistration
 from .geometry import _cross, _lo_hi, _query_self, _rowdot, _rownorm
 from .template import Template
@@ -1608,43 +1608,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         return energy, screen.residual(Rw, trans) + _ENERGY_WEIGHT * energy, (Rw, trans, screen.c.copy(),
                                                                                screen.scale)
 
-    def candidates(fits):
-        """The labellings' pair fits recorded, each labelling once (as its unusable limbs are dropped)."""
-        cands, seen = [], set()
-        for f in fits:
-            h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
-            dropped = f.pop("dropped")
-            info[f"hypothesis_{h}_pairs"] = f["pair"]
-            info[f"hypothesis_{h}_tips"] = [int(x) for x in f["perm"]]
-            info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == q])), 4) if np.any(roles == q)
-                                             else None for q in range(6)]
-            if dropped:
-                info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
-            key = tuple(int(f["perm"][q]) if np.any(roles == q) else -1 for q in range(5))
-            if key in seen:  # the same labelling once its unusable limbs are dropped
-                continue
-            seen.add(key)
-            cands.append(dict(f, h=h, roles=roles))
-            if progress:
-                progress(h + 1, len(hyps) + max(1, n_registrations))
-        info["t_pairs"] = time.perf_counter() - t0
-        return cands
-
-    # the labellings are independent: their pair fits, then the screening of the labellings they leave, shared out
-    # between this process and one forked child (two cores)
-    _, cands, scores = fork_map_then(pair_fit, list(enumerate(hyps)), candidates, screen_one, _WORKERS)
-    info["t_screen"] = time.perf_counter() - t0
-    for c, (energy, sc, fit_s) in zip(cands, scores):
-        c["energy"], c["screen"], c["screened"] = energy, sc, fit_s
-        info[f"hypothesis_{c['h']}_screen"] = c["screen"]
-        info[f"hypothesis_{c['h']}_energy"] = c["energy"]
-    cands.sort(key=lambda c: c["screen"])
-    best = None
-    n_full = max(1, n_registrations)
-    if len(cands) > 1 and cands[0]["screen"] < _CLEAR_WIN * cands[1]["screen"]:
-        n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
-    info["full_registrations"] = n_full
-
     def full_result(c):
         """:func:`full_fit` of ``c`` on its own copy of ``reg``: (Rw, trans, residual, shape, scale)."""
         r = reg.copy()
@@ -1669,37 +1632,96 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                   anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
         return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
 
-    # the best few at once (two cores), their facing tests beside them: whichever wins, its facing test (itself and
-    # its relatives) is among theirs — a single one is the choice already; of two, most often each is the other's
-    # relative, the tests of both the same few fits (when they are not, the winner's test follows them)
-    family = {id(x): _relatives(x, cands, _FACING_KINDS) for x in cands[:n_full]}
-    early: list = []
-    for x in cands[:n_full]:
-        early += [y for y in ([x] + family[id(x)] if family[id(x)] else []) if all(y is not z for z in early)]
-    if not _FACING_BESIDE or any(len(early) != ((1 + len(family[id(x)])) if family[id(x)] else 0)
-                                 for x in cands[:n_full]):
-        early = []  # (a fit that could be wasted: one of them has another test, or none)
-    done = fork_map(_call, [partial(full_result, x) for x in cands[:n_full]]
-                    + [partial(facing_fit, x) for x in early], _WORKERS, fork=False)
-    fulls, early_fits = done[:n_full], {id(y): f for y, f in zip(early, done[n_full:])}
-    for c, f in zip(cands, fulls):
-        c["registered"] = f  # (a second opinion on it takes this registration as it is)
-    info["t_full"] = time.perf_counter() - t0
-    for j, (c, (Rw, trans, res, shape_j, scale_j)) in enumerate(zip(cands, fulls)):
-        info[f"hypothesis_{c['h']}_residual"] = res
-        # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
-        # freedom a body facing backwards can be bent and reshaped onto a surface, the quick fit tells it better
-        res += _ENERGY_WEIGHT * _pose_energy(skel, Rw) + c["screen"]
-        if best is None or res < best[0]:
-            best = (res, c, Rw, trans, shape_j, scale_j)
-        if progress:
-            progress(len(hyps) + j + 1, len(hyps) + n_full)
-    res, c, Rw, trans, shape_c, scale = best
-    rel = family[id(c)]
+    def either(item):
+        """(``"full"``, labelling): :func:`full_result`; (``"facing"``, labelling): :func:`facing_fit`."""
+        kind, x = item
+        return full_result(x) if kind == "full" else facing_fit(x)
+
+    st: dict = {}  # what the stages below decide (in this process, between the maps)
+
+    def candidates(fits):
+        """The labellings' pair fits recorded, each labelling once (as its unusable limbs are dropped)."""
+        cands, seen = [], set()
+        for f in fits:
+            h, roles, dist = f.pop("h"), f.pop("roles"), f.pop("dist")
+            dropped = f.pop("dropped")
+            info[f"hypothesis_{h}_pairs"] = f["pair"]
+            info[f"hypothesis_{h}_tips"] = [int(x) for x in f["perm"]]
+            info[f"hypothesis_{h}_roles"] = [round(float(np.median(dist[roles == q])), 4) if np.any(roles == q)
+                                             else None for q in range(6)]
+            if dropped:
+                info[f"hypothesis_{h}_dropped"] = ",".join(dropped)
+            key = tuple(int(f["perm"][q]) if np.any(roles == q) else -1 for q in range(5))
+            if key in seen:  # the same labelling once its unusable limbs are dropped
+                continue
+            seen.add(key)
+            cands.append(dict(f, h=h, roles=roles))
+            if progress:
+                progress(h + 1, len(hyps) + max(1, n_registrations))
+        info["t_pairs"] = time.perf_counter() - t0
+        st["cands"] = cands
+        return cands
+
+    def screened(scores):
+        """The screening recorded and the labellings ranked by it: the best few get the full registration, and
+        their facing tests beside them where those are the same few fits whichever wins (the items of both)."""
+        cands = st["cands"]
+        info["t_screen"] = time.perf_counter() - t0
+        for c, (energy, sc, fit_s) in zip(cands, scores):
+            c["energy"], c["screen"], c["screened"] = energy, sc, fit_s
+            info[f"hypothesis_{c['h']}_screen"] = c["screen"]
+            info[f"hypothesis_{c['h']}_energy"] = c["energy"]
+        cands.sort(key=lambda c: c["screen"])
+        n_full = max(1, n_registrations)
+        if len(cands) > 1 and cands[0]["screen"] < _CLEAR_WIN * cands[1]["screen"]:
+            n_full = 1  # a clear winner already: the full registration of the runner-up would not change the choice
+        info["full_registrations"] = n_full
+        # the best few at once (two cores), their facing tests beside them: whichever wins, its facing test
+        # (itself and its relatives) is among theirs — a single one is the choice already; of two, most often each
+        # is the other's relative, the tests of both the same few fits (when they are not, the winner's test
+        # follows them)
+        family = {id(x): _relatives(x, cands, _FACING_KINDS) for x in cands[:n_full]}
+        early: list = []
+        for x in cands[:n_full]:
+            early += [y for y in ([x] + family[id(x)] if family[id(x)] else []) if all(y is not z for z in early)]
+        if not _FACING_BESIDE or any(len(early) != ((1 + len(family[id(x)])) if family[id(x)] else 0)
+                                     for x in cands[:n_full]):
+            early = []  # (a fit that could be wasted: one of them has another test, or none)
+        st.update(n_full=n_full, family=family, early=early)
+        return [("full", x) for x in cands[:n_full]] + [("facing", x) for x in early]
+
+    def registered(done):
+        """The full registrations recorded and the best registered labelling chosen; its facing test (itself
+        and its relatives) unless it was made beside them (the items of that test)."""
+        cands, n_full, early = st["cands"], st["n_full"], st["early"]
+        fulls = done[:n_full]
+        st["early_fits"] = {id(y): f for y, f in zip(early, done[n_full:])}
+        for c, f in zip(cands, fulls):
+            c["registered"] = f  # (a second opinion on it takes this registration as it is)
+        info["t_full"] = time.perf_counter() - t0
+        best = None
+        for j, (c, (Rw, trans, res, shape_j, scale_j)) in enumerate(zip(cands, fulls)):
+            info[f"hypothesis_{c['h']}_residual"] = res
+            # the full fit (more points, more steps, more shape freedom) and the quick one both judge: with all its
+            # freedom a body facing backwards can be bent and reshaped onto a surface, the quick fit tells it better
+            res += _ENERGY_WEIGHT * _pose_energy(skel, Rw) + c["screen"]
+            if best is None or res < best[0]:
+                best = (res, c, Rw, trans, shape_j, scale_j)
+            if progress:
+                progress(len(hyps) + j + 1, len(hyps) + n_full)
+        st["best"] = best
+        rel = st["family"][id(best[1])]
+        return [("facing", x) for x in [best[1]] + rel] if rel and not early else []
+
+    # the labellings are independent: their pair fits, the screening of the labellings they leave, the best few's
+    # full registrations and facing tests, shared out between this process and one forked child (two cores)
+    stages = fork_chain(pair_fit, list(enumerate(hyps)), [(candidates, screen_one), (screened, either),
+                                                           (registered, either)], _WORKERS)
+    res, c, Rw, trans, shape_c, scale = st["best"]
+    cands, early, rel, n_full = st["cands"], st["early"], st["family"][id(c)], st["n_full"]
     info["facing_ahead"] = len(early)
     if rel:  # (a template without a shape model: pose and scale only)
-        fits = [early_fits[id(x)] for x in [c] + rel] if early else fork_map(facing_fit, [c] + rel, _WORKERS,
-                                                                               fork=False)
+        fits = [st["early_fits"][id(x)] for x in [c] + rel] if early else stages[3][1]
         info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
         k = int(np.argmin(fits[1:])) + 1
         if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:

@@ -137,8 +137,8 @@ def test_fork_call_raises_the_childs_exception():
 
 
 @needs_fork
-def test_fork_map_then_shares_both_maps_with_one_child():
-    from o3dskin._parallel import fork_map_then
+def test_fork_chain_shares_every_map_with_one_child():
+    from o3dskin._parallel import fork_chain
 
     forks = []
     real_fork = os.fork
@@ -161,22 +161,30 @@ def test_fork_map_then_shares_both_maps_with_one_child():
         time.sleep(0.01)
         return item[1] + 1, os.getpid(), _parallel._IN_CHILD
 
+    def third_items(out2):  # (here too)
+        between_pids.append(os.getpid())
+        return [("third", v) for v, _, _ in out2]
+
     os.fork = counted_fork
     try:
-        out, items2, out2 = fork_map_then(first, range(20), between, second)
+        (_, out), (items2, out2), (items3, out3) = fork_chain(first, range(20), [(between, second),
+                                                                               (third_items, second)])
     finally:
         os.fork = real_fork
-    assert len(forks) == 1 and between_pids == [os.getpid()]
+    assert len(forks) == 1 and between_pids == [os.getpid()] * 2
     assert [v for v, _ in out] == [x * x for x in range(20)] and len({p for _, p in out}) == 2
     assert items2 == [("second", x * x) for x in range(20)]
     assert [v for v, _, _ in out2] == [x * x + 1 for x in range(20)]
     pids2 = {p for _, p, _ in out2}
     assert os.getpid() in pids2 and len(pids2) == 2 and any(c for _, _, c in out2)  # (both took some)
+    assert items3 == [("third", x * x + 1) for x in range(20)]
+    assert [v for v, _, _ in out3] == [x * x + 2 for x in range(20)]
+    assert len({p for _, p, _ in out3}) == 2
 
 
 @needs_fork
-def test_fork_map_then_raises_either_maps_exception_and_survives_a_dead_child():
-    from o3dskin._parallel import fork_map_then
+def test_fork_chain_raises_either_maps_exception_and_survives_a_dead_child():
+    from o3dskin._parallel import fork_chain
 
     def bad_first(x):
         time.sleep(0.01)
@@ -186,7 +194,7 @@ def test_fork_map_then_raises_either_maps_exception_and_survives_a_dead_child():
 
     for _ in range(2):  # item 5 may fall to either process
         with pytest.raises(ValueError, match="first map, item 5"):
-            fork_map_then(bad_first, range(10), list, lambda y: y)
+            fork_chain(bad_first, range(10), [(list, lambda y: y)])
 
     def bad_second(y):
         time.sleep(0.01)
@@ -196,7 +204,7 @@ def test_fork_map_then_raises_either_maps_exception_and_survives_a_dead_child():
 
     for _ in range(2):
         with pytest.raises(KeyError, match="second map, item 7"):
-            fork_map_then(lambda x: (time.sleep(0.01), x)[1], range(10), list, bad_second)
+            fork_chain(lambda x: (time.sleep(0.01), x)[1], range(10), [(list, bad_second)])
 
     def dies_in_second(y):
         time.sleep(0.01)
@@ -204,8 +212,10 @@ def test_fork_map_then_raises_either_maps_exception_and_survives_a_dead_child():
             os._exit(3)
         return -y
 
-    out, items2, out2 = fork_map_then(lambda x: (time.sleep(0.01), x)[1], range(8), list, dies_in_second)
-    assert out == items2 == list(range(8)) and out2 == [-y for y in range(8)]
+    (_, out), (items2, out2), (items3, out3) = fork_chain(lambda x: (time.sleep(0.01), x)[1], range(8),
+                                                         [(list, dies_in_second), (list, lambda y: y + 1)])
+    assert out == items2 == list(range(8)) and out2 == items3 == [-y for y in range(8)]
+    assert out3 == [1 - y for y in range(8)]
 
 
 @needs_fork
@@ -230,11 +240,11 @@ def test_fork_map_ahead_runs_beside_and_the_caller_joins_in():
     assert slow.result() == [1, 2]  # asked for after all: computed here
 
 
-def test_fork_map_then_and_ahead_without_a_fork(monkeypatch):
-    from o3dskin._parallel import fork_map_ahead, fork_map_then
+def test_fork_chain_and_ahead_without_a_fork(monkeypatch):
+    from o3dskin._parallel import fork_chain, fork_map_ahead
 
     monkeypatch.setenv("O3DSKIN_FORK", "0")
-    out, items2, out2 = fork_map_then(lambda x: x * 2, range(5), lambda o: o[::-1], lambda y: (y, os.getpid()))
+    (_, out), (items2, out2) = fork_chain(lambda x: x * 2, range(5), [(lambda o: o[::-1], lambda y: (y, os.getpid()))])
     assert out == [0, 2, 4, 6, 8] and items2 == [8, 6, 4, 2, 0] and [y for y, _ in out2] == items2
     calls = []
     job = fork_map_ahead(lambda x: calls.append(x) or x, [3, 4])
