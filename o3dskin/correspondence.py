@@ -1690,7 +1690,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         st.update(n_full=n_full, family=family, early=early)
         return [("full", x) for x in cands[:n_full]] + [("facing", x) for x in early]
 
-    def registered(done):
+    def full_registered(done):
         """The full registrations recorded and the best registered labelling chosen; its facing test (itself
         and its relatives) unless it was made beside them (the items of that test)."""
         cands, n_full, early = st["cands"], st["n_full"], st["early"]
@@ -1713,22 +1713,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         rel = st["family"][id(best[1])]
         return [("facing", x) for x in [best[1]] + rel] if rel and not early else []
 
-    # the labellings are independent: their pair fits, the screening of the labellings they leave, the best few's
-    # full registrations and facing tests, shared out between this process and one forked child (two cores)
-    stages = fork_chain(pair_fit, list(enumerate(hyps)), [(candidates, screen_one), (screened, either),
-                                                           (registered, either)], _WORKERS)
-    res, c, Rw, trans, shape_c, scale = st["best"]
-    cands, early, rel, n_full = st["cands"], st["early"], st["family"][id(c)], st["n_full"]
-    info["facing_ahead"] = len(early)
-    if rel:  # (a template without a shape model: pose and scale only)
-        fits = [st["early_fits"][id(x)] for x in [c] + rel] if early else stages[3][1]
-        info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
-        k = int(np.argmin(fits[1:])) + 1
-        if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
-            c = rel[k - 1]
-            Rw, trans = full_fit(c)
-            shape_c, scale = reg.c.copy(), reg.scale
-    info["t_map"] = time.perf_counter() - t0
     diag = shape.diagonal
     Fm = template.faces
 
@@ -1814,11 +1798,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     sub = np.random.default_rng(seed + 5).choice(n_probe, min(n_probe, _LOOK_POINTS), replace=False)  # in probe
     look_idx = probe[sub] if large else sub  # ... in the target
 
-    looks = []
-    for x in [c] + list(rel):
-        looks += [k for k in x.get("kept") or () if all(k is not y for y in looks)]
-    looks = looks[:_HAND_LOOKS]
-
     def registered(x):
         """Labelling ``x`` registered in full: (its copy of ``reg``, Rw, trans). The full registration made of it
         already, if any; else one continuing its screening fit (:func:`screen_one`: the schedule's first three
@@ -1896,19 +1875,53 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
             work.cancel()
         return pre
 
+    def chose(done):
+        """The facing test's verdict (``done``: its fits, unless made beside the full registrations): the chosen
+        labelling; then how well it, registered but not yet refined, explains the look sample (the yardstick of
+        the hand looks, and where there are none, whether the second opinions start ahead, below). The items of
+        the next map: the choice's refinement beside its hand looks, if any (else the refinement follows alone)."""
+        res, c, Rw, trans, shape_c, scale = st["best"]
+        early, rel = st["early"], st["family"][id(c)]
+        info["facing_ahead"] = len(early)
+        if rel:  # (a template without a shape model: pose and scale only)
+            fits = [st["early_fits"][id(x)] for x in [c] + rel] if early else done
+            info["facing_test"] = [round(float(f), 5) for f in fits] + [int(x["h"]) for x in rel]
+            k = int(np.argmin(fits[1:])) + 1
+            if fits[k] < (1.0 - _FACING_MARGIN) * fits[0]:
+                c = rel[k - 1]
+                Rw, trans = full_fit(c)
+                shape_c, scale = reg.c.copy(), reg.scale
+        info["t_map"] = time.perf_counter() - t0
+        looks = []
+        for x in [c] + list(rel):
+            looks += [k for k in x.get("kept") or () if all(k is not y for y in looks)]
+        looks = looks[:_HAND_LOOKS]
+        r1 = reg.copy()
+        r1.c[:] = shape_c
+        r1.scale = scale
+        q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
+        info["choice_look"] = round(q0, 4)
+        st.update(c=c, rel=rel, Rw=Rw, trans=trans, shape_c=shape_c, scale=scale, looks=looks, q0=q0)
+        return ([("finish", (Rw, trans, shape_c, scale))] + [("look", (x, q0)) for x in looks]) if looks else []
+
+    def refine_or_look(item):
+        """(``"finish"``, its arguments): the choice's refinement (:func:`finish`); (``"look"``, (labelling,
+        yardstick)): :func:`look`."""
+        kind, a = item
+        return finish(reg, *a) if kind == "finish" else look(*a)
+
+    # the labellings are independent: their pair fits, the screening of the labellings they leave, the best few's
+    # full registrations and facing tests, the choice's refinement beside its hand looks: shared out between this
+    # process and one forked child (two cores)
+    stages = fork_chain(pair_fit, list(enumerate(hyps)), [(candidates, screen_one), (screened, either),
+                                                           (full_registered, either), (chose, refine_or_look)],
+                        _WORKERS)
+    cands, n_full, c, rel, looks, q0 = (st[key] for key in ("cands", "n_full", "c", "rel", "looks", "q0"))
+    Rw, trans, shape_c, scale = (st[key] for key in ("Rw", "trans", "shape_c", "scale"))
     spec = None  # (labellings, their looks in a forked process)
-    # how well the choice, not yet refined, explains the look sample: the yardstick of the hand looks, and where
-    # there are none, whether the second opinions start ahead (below)
-    r1 = reg.copy()
-    r1.c[:] = shape_c
-    r1.scale = scale
-    q0 = float(explained(r1.posed(Rw, trans)[0][:nv], look_idx)[0].mean())
-    info["choice_look"] = round(q0, 4)
     q_reg = q0  # (the choice's look as registered, before its refinement)
     if looks:
-        done = fork_map(_call, [partial(finish, reg, Rw, trans, shape_c, scale)]
-                        + [partial(look, x, q0) for x in looks], _WORKERS, fork=False)
-        fin, looked = done[0], done[1:]
+        fin, looked = stages[4][1][0], stages[4][1][1:]
         c, fin, q_reg = better_look(q0, looks, looked, c, fin, "hand_looks", q_reg=q0)
     else:
         # the first second opinions' registrations start at once in a forked process, on the core the
