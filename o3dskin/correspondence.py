@@ -499,10 +499,12 @@ def _limb_lengths(D: np.ndarray) -> np.ndarray:
     return np.array([1.0, D[1, 2], D[1, 2], D[3, 4], D[3, 4], 0.5 * (D[0, 3] + D[0, 4])])
 
 
-def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.012):
+def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.012,
+                   orders: np.ndarray | None = None):
     """Ring-averaging matrix (m, n) — row = area-weighted mean over the points whose geodesic distance to one tip
     is within ``band`` of a level (distances in the family's unit, :func:`ring_units`) — and the (role, level)
-    key of each row."""
+    key of each row. ``orders``: each field's ascending order (``np.argsort`` of the rows of ``fields``), if
+    known already (the labellings of one target share their tips' fields): the same rings."""
     rows, cols, vals, keys = [], [], [], []
     units = np.broadcast_to(np.asarray(units, float), (6,))
     F = fields / units[:5, None]
@@ -519,7 +521,8 @@ def geodesic_rings(fields: np.ndarray, mass: np.ndarray, units, band: float = 0.
     ordered: dict = {}
     for r, lev, f in sets:
         if r not in ordered:
-            o = np.argsort(f, kind="stable")
+            # (a field's order is its scaled copy's: a positive unit keeps it ascending)
+            o = orders[r] if orders is not None and r < 5 else np.argsort(f, kind="stable")
             ordered[r] = (o, f[o])
         o, fs = ordered[r]
         a, b = np.searchsorted(fs, (lev - band - 1e-6, lev + band + 1e-6))
@@ -1512,6 +1515,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                 heads[key] = len(tipS) - 1
         perm[0] = heads[key]
     tipS, fieldsS = np.array(tipS), np.array(fieldsS)
+    ordersS = np.argsort(fieldsS, axis=1, kind="stable")  # (each tip's field sorted once for every labelling)
     info["t_geodesics"] = time.perf_counter() - t0
     # ---- 2. ring pairs and a pose fit per labelling
     def pair_fit(item):
@@ -1523,7 +1527,8 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         absent = [q for q in range(5) if perm[q] < 0]
         perm = np.where(perm < 0, perm[0], perm)
         RgS, keysS = geodesic_rings(fieldsS[perm], ms,
-                                    ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]))
+                                    ring_units(fieldsS[perm][:, tipS[perm]], rootAS, td["lengths"]),
+                                    orders=ordersS[perm])
         both = [(i, td["ring_keys"][kk]) for i, kk in enumerate(keysS) if kk in td["ring_keys"]]
         iS = np.array([a for a, _ in both], np.int64)
         ids = np.concatenate([nv + np.array([b for _, b in both], np.int64), td["tips"]])

@@ -1030,6 +1030,8 @@ def test_geodesic_rings_are_the_points_within_each_levels_band():
         fields[:, rng.choice(n, 30)] = np.inf
         mass, units = rng.random(n), rng.uniform(0.8, 1.2, 6)
         R, keys = geodesic_rings(fields, mass, units, band=band)
+        R2, keys2 = geodesic_rings(fields, mass, units, band=band, orders=np.argsort(fields, axis=1, kind="stable"))
+        assert keys2 == keys and (R2 != R).nnz == 0  # (the fields' orders given: the same rings)
         F = fields / units[:5, None]
         limbs = np.any([F[r] < _RING_LEVELS[r][-1] + 0.02 for r in range(1, 5)], axis=0)
         sets = [(r, lev, F[r]) for r in range(5) for lev in _RING_LEVELS[r]]
