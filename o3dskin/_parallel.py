@@ -17,6 +17,7 @@ import traceback
 from typing import Callable, Sequence
 
 _IN_CHILD = False
+_MAX_ITEMS = 16_000  # items a forked map shares out: their 2-byte numbers must fit in a pipe (64 KiB)
 _POOL_PREFIX = "o3dskin-"  # our own idle pool threads (holding no lock) do not stop a fork
 
 
@@ -55,7 +56,7 @@ def fork_map(fn: Callable, items: Sequence, workers: int = 2, fork: bool = True)
     n = len(items)
     if workers < 2 or n < 2:
         return [fn(x) for x in items]
-    if not fork or not fork_allowed() or n > 16_000:  # (the work list must fit in a pipe: 64 KiB)
+    if not fork or not fork_allowed() or n > _MAX_ITEMS:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix=_POOL_PREFIX + "map") as pool:
@@ -284,20 +285,21 @@ def fork_chain(fn: Callable, items: Sequence, then: Sequence = (), workers: int 
     ~10 ms, and after it each process's first write to every page they share several times that). The later
     maps' items must pickle: the child gets them through a pipe. Returns [(items, out), (items_2, out_2), ...]."""
     items = list(items)
-    if workers < 2 or len(items) < 2 or not fork_allowed() or len(items) > 16_000:
+    if workers < 2 or len(items) < 2 or not fork_allowed() or len(items) > _MAX_ITEMS:
         done = [(items, fork_map(fn, items, workers))]
         for between, fn_k in then:
             items_k = list(between(done[-1][1]))
             done.append((items_k, fork_map(fn_k, items_k, workers)))
         return done
     fns = [fn] + [f for _, f in then]
-    toks = [_token_pipe(len(items))] + [os.pipe() for _ in then]  # (the later maps' numbers, once known)
+    tok_r, tok_w = zip(*(os.pipe() for _ in fns))  # each map's item numbers (the later ones' once known)
+    tok_w = list(tok_w)
     down_r, down_w = os.pipe()  # the later maps' items, to the child
 
     def child(up):
         shared = items
         for k, f in enumerate(fns):
-            done = _take_all(f, shared, toks[k] if k == 0 else toks[k][0])
+            done = _take_all(f, shared, tok_r[k])
             _send(up, done)
             if k + 1 == len(fns) or not all(ok for _, ok, _ in done):
                 return
@@ -305,32 +307,32 @@ def fork_chain(fn: Callable, items: Sequence, then: Sequence = (), workers: int 
             if shared is None:
                 return
 
-    pid, up_r = _fork(child, close=(down_w, *(w for _, w in toks[1:])))
+    def numbers(k: int, n: int) -> None:  # the map's item numbers, all at once (then the pipe reads empty)
+        _write_all(tok_w[k], _token_bytes(n))
+        os.close(tok_w[k])
+        tok_w[k] = None
+
+    numbers(0, len(items))
+    pid, up_r = _fork(child, close=(down_w, *tok_w[1:]))
     os.close(down_r)
-    open_fds = [toks[0], down_w, *(fd for pair in toks[1:] for fd in pair), up_r]
     reaped = False
     try:
-        done = [(items, _share_here(fn, items, toks[0], up_r))]
+        done = [(items, _share_here(fn, items, tok_r[0], up_r))]
         for k, (between, fn_k) in enumerate(then, 1):
             items_k = list(between(done[-1][1]))
-            shared = items_k if len(items_k) <= 16_000 else []  # (the work list must fit in a pipe: 64 KiB)
+            shared = items_k if len(items_k) <= _MAX_ITEMS else []
             try:
                 _send(down_w, shared)
             except BrokenPipeError:  # (the child is gone: this map's items all done here)
                 pass
-            tok_r, tok_w = toks[k]
-            _write_all(tok_w, _token_bytes(len(shared)))
-            os.close(tok_w)
-            open_fds.remove(tok_w)
-            out_k = _share_here(fn_k, shared, tok_r, up_r)
+            numbers(k, len(shared))
+            out_k = _share_here(fn_k, shared, tok_r[k], up_r)
             done.append((items_k, out_k if shared is items_k else fork_map(fn_k, items_k, workers)))
-        os.close(down_w)
-        open_fds.remove(down_w)
         os.waitpid(pid, 0)
         reaped = True
         return done
     finally:
-        for fd in open_fds:
+        for fd in (*tok_r, *(w for w in tok_w if w is not None), down_w, up_r):
             os.close(fd)
         if not reaped:
             _kill(pid)

@@ -1132,6 +1132,12 @@ def _relatives(c: dict, cands: list, kinds=("mirror",)) -> list[dict]:
     return out
 
 
+def _look_bar(q_ref: float, q_reg: float | None) -> float:
+    """What an alternative's look must beat to be refined: the choice's look refined (``q_ref``) and, if known,
+    as registered (``q_reg``)."""
+    return q_ref if q_reg is None else max(q_ref, q_reg)
+
+
 def _pose_energy(skel, Rw: np.ndarray) -> float:
     """Sum over the non-root bones of their squared relative rotation angle (rad^2)."""
     from .fitting import relative_from_world
@@ -1637,11 +1643,6 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
                                   anchor_weight=_ANCHOR_WEIGHT, solve_scale=True, morph_prior=_MORPH_PRIOR)
         return face.residual(R2, t2) + _ENERGY_WEIGHT * _pose_energy(skel, R2)
 
-    def either(item):
-        """(``"full"``, labelling): :func:`full_result`; (``"facing"``, labelling): :func:`facing_fit`."""
-        kind, x = item
-        return full_result(x) if kind == "full" else facing_fit(x)
-
     st: dict = {}  # what the stages below decide (in this process, between the maps)
 
     def candidates(fits):
@@ -1844,7 +1845,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         qs = [lk[3] for lk in looked]
         j = int(np.argmax(qs))
         info[key] = [round(v, 4) for v in [q_ref] + qs] + [int(x["h"]) for x in xs]
-        if qs[j] > q_ref and (q_reg is None or qs[j] > q_reg):
+        if qs[j] > _look_bar(q_ref, q_reg):
             f2 = refined_look(looked[j])
             info[key] += [round(float(fin["conf"].mean()), 4), round(float(f2["conf"].mean()), 4)]
             if f2["conf"].mean() > fin["conf"].mean() + margin:
@@ -1909,18 +1910,21 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
         st.update(c=c, rel=rel, Rw=Rw, trans=trans, shape_c=shape_c, scale=scale, looks=looks, q0=q0)
         return ([("finish", (Rw, trans, shape_c, scale))] + [("look", (x, q0)) for x in looks]) if looks else []
 
-    def refine_or_look(item):
-        """(``"finish"``, its arguments): the choice's refinement (:func:`finish`); (``"look"``, (labelling,
-        yardstick)): :func:`look`."""
+    tasks = {"full": full_result, "facing": facing_fit, "finish": lambda a: finish(reg, *a),
+             "look": lambda a: look(*a)}
+
+    def task(item):
+        """One item of the maps below: (``"full"``, labelling): :func:`full_result`; (``"facing"``, labelling):
+        :func:`facing_fit`; (``"finish"``, its arguments): the choice's refinement (:func:`finish`); (``"look"``,
+        (labelling, yardstick)): :func:`look`."""
         kind, a = item
-        return finish(reg, *a) if kind == "finish" else look(*a)
+        return tasks[kind](a)
 
     # the labellings are independent: their pair fits, the screening of the labellings they leave, the best few's
     # full registrations and facing tests, the choice's refinement beside its hand looks: shared out between this
     # process and one forked child (two cores)
-    stages = fork_chain(pair_fit, list(enumerate(hyps)), [(candidates, screen_one), (screened, either),
-                                                           (full_registered, either), (chose, refine_or_look)],
-                        _WORKERS)
+    stages = fork_chain(pair_fit, list(enumerate(hyps)), [(candidates, screen_one), (screened, task),
+                                                           (full_registered, task), (chose, task)], _WORKERS)
     cands, n_full, c, rel, looks, q0 = (st[key] for key in ("cands", "n_full", "c", "rel", "looks", "q0"))
     Rw, trans, shape_c, scale = (st[key] for key in ("Rw", "trans", "shape_c", "scale"))
     spec = None  # (labellings, their looks in a forked process)
@@ -1942,7 +1946,7 @@ def _correspond(template, target, *, k, landmarks, refine, seed, max_basis_point
     def bar_of(fin, q_reg):
         """(the look of the refined choice ``fin``, what an alternative's look must beat to be refined)."""
         q_ref = float(explained(fin["posed"], look_idx)[0].mean())
-        return q_ref, q_ref if q_reg is None else max(q_ref, q_reg)
+        return q_ref, _look_bar(q_ref, q_reg)
 
     def opinions(c, fin, q_reg, alts, pre, key, bar):
         """The alternatives ``alts`` (``pre``: those registered already, by rank) against the choice (``c``,

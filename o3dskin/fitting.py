@@ -12,7 +12,7 @@ from scipy.linalg import LinAlgError
 from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.spatial import cKDTree
 
-from .geometry import _cross, _rowdot, _rownorm
+from .geometry import _cross, _rowdot, _rownorm, _unordered
 from .skeleton import Skeleton, axis_angle_to_matrix, forward_kinematics, matrix_to_axis_angle
 
 
@@ -226,14 +226,6 @@ _BLOCK_PAIRS = 500  # pairs from which the normal equations are block-sparse
 def _unit_rows(v: np.ndarray) -> np.ndarray:
     """The rows of ``v`` (n, 3) scaled to unit length (zero rows stay zero)."""
     return v / np.maximum(_rownorm(v), 1e-12)[:, None]
-
-
-def _unordered(answers: tuple, order: np.ndarray) -> tuple:
-    """A kd-tree's (distances, indices) for questions asked in ``order``, put back in the questions' own order."""
-    d, i = answers
-    dd, ii = np.empty_like(d), np.empty_like(i)
-    dd[order], ii[order] = d, i
-    return dd, ii
 
 
 def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -649,10 +649,7 @@ def _query_coherent(tree: cKDTree, queries: np.ndarray, k: int = 1) -> tuple[np.
     if len(queries) < _COHERENT_FROM:
         return tree.query(queries, k=k, workers=-1)
     o = _coherent_order(queries)
-    d, i = tree.query(queries[o], k=k, workers=-1)
-    dd, ii = np.empty_like(d), np.empty_like(i)
-    dd[o], ii[o] = d, i
-    return dd, ii
+    return _unordered(tree.query(queries[o], k=k, workers=-1), o)
 
 
 def _query_self(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -662,9 +659,14 @@ def _query_self(points: np.ndarray, k: int, tree: cKDTree | None = None) -> tupl
     queries are ~10% quicker; a 58k-point cloud's 17 nearest ~20% less than in the points' order)."""
     tree = tree if tree is not None else cKDTree(points, balanced_tree=False)
     o = tree.indices
-    d, i = tree.query(tree.data[o], k=k, workers=-1)
+    return _unordered(tree.query(tree.data[o], k=k, workers=-1), o)
+
+
+def _unordered(answers: tuple, order: np.ndarray) -> tuple:
+    """A kd-tree's (distances, indices) for questions asked in ``order``, put back in the questions' own order."""
+    d, i = answers
     dd, ii = np.empty_like(d), np.empty_like(i)
-    dd[o], ii[o] = d, i
+    dd[order], ii[order] = d, i
     return dd, ii
 
 
